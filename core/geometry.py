@@ -1,0 +1,156 @@
+"""Rigid-body poses with named frames, numpy only.
+
+A :class:`Pose` is the pose of frame ``child`` expressed in frame ``frame``: ``T_<frame>_<child>``.
+Quaternions are ``quat_xyzw`` (scalar last) everywhere in pdlor and on the wire; UR's rotation
+vectors are converted only in the UR driver (:func:`rotvec_to_quat`, :func:`quat_to_rotvec`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pdlor.errors import LimitViolation
+
+
+def _finite(name: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape != shape:
+        raise LimitViolation(f"{name} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise LimitViolation(f"{name} contains NaN or inf: {a}")
+    return a
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    n = float(np.linalg.norm(q))
+    if not np.isfinite(n) or n < 1e-12:
+        raise LimitViolation(f"quaternion has zero or non-finite norm: {q}")
+    q = q / n
+    return q if q[3] >= 0.0 else -q
+
+
+def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    x, y, z, w = quat_normalize(q_xyzw)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    R = np.asarray(R, dtype=np.float64)
+    t = np.trace(R)
+    if t > 0.0:
+        s = 2.0 * np.sqrt(t + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    return quat_normalize(np.array(q))
+
+
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    rv = np.asarray(rv, dtype=np.float64)
+    th = float(np.linalg.norm(rv))
+    if th < 1e-12:
+        return np.eye(3)
+    k = rv / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    q = matrix_to_quat(R)
+    return quat_to_rotvec(q)
+
+
+def rotvec_to_quat(rv: np.ndarray) -> np.ndarray:
+    rv = np.asarray(rv, dtype=np.float64)
+    th = float(np.linalg.norm(rv))
+    if th < 1e-12:
+        return np.array([0.5 * rv[0], 0.5 * rv[1], 0.5 * rv[2], 1.0]) / np.sqrt(1 + 0.25 * th * th)
+    k = rv / th
+    return quat_normalize(np.concatenate([k * np.sin(th / 2), [np.cos(th / 2)]]))
+
+
+def quat_to_rotvec(q_xyzw: np.ndarray) -> np.ndarray:
+    q = quat_normalize(q_xyzw)
+    v = q[:3]
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        return 2.0 * v
+    th = 2.0 * np.arctan2(s, q[3])
+    return v / s * th
+
+
+def rotation_angle_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle of the rotation that takes R_a to R_b."""
+    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Pose of frame ``child`` in frame ``frame`` (``T_frame_child``); metres, unit quaternion."""
+
+    position_m: np.ndarray
+    quat_xyzw: np.ndarray
+    frame: str = "base"
+    child: str = "tool0"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position_m", _finite("position_m", self.position_m, (3,)))
+        q = _finite("quat_xyzw", self.quat_xyzw, (4,))
+        object.__setattr__(self, "quat_xyzw", quat_normalize(q))
+
+    @classmethod
+    def identity(cls, frame: str = "base", child: str = "tool0") -> Pose:
+        return cls(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), frame, child)
+
+    @classmethod
+    def from_matrix(cls, T: np.ndarray, frame: str = "base", child: str = "tool0") -> Pose:
+        T = _finite("T", T, (4, 4))
+        return cls(T[:3, 3].copy(), matrix_to_quat(T[:3, :3]), frame, child)
+
+    @classmethod
+    def from_rotvec(
+        cls, pos_m: np.ndarray, rotvec_rad: np.ndarray, frame: str = "base", child: str = "tool0"
+    ) -> Pose:
+        return cls(np.asarray(pos_m, float), rotvec_to_quat(_finite("rotvec", rotvec_rad, (3,))), frame, child)
+
+    def matrix(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(self.quat_xyzw)
+        T[:3, 3] = self.position_m
+        return T
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return quat_to_matrix(self.quat_xyzw)
+
+    def rotvec(self) -> np.ndarray:
+        return quat_to_rotvec(self.quat_xyzw)
+
+    def as_array(self) -> np.ndarray:
+        """``[x, y, z, qx, qy, qz, qw]``: the wire layout."""
+        return np.concatenate([self.position_m, self.quat_xyzw])
+
+    def inverse(self) -> Pose:
+        return Pose.from_matrix(np.linalg.inv(self.matrix()), self.child, self.frame)
+
+    def __matmul__(self, other: Pose) -> Pose:
+        if self.child != other.frame:
+            raise ValueError(f"cannot compose T_{self.frame}_{self.child} with T_{other.frame}_{other.child}")
+        return Pose.from_matrix(self.matrix() @ other.matrix(), self.frame, other.child)

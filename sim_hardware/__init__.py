@@ -1,0 +1,1 @@
+"""pdlor.sim_hardware"""
