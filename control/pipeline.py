@@ -1,0 +1,390 @@
+"""The control tick: wrench processing -> safety -> controller -> IK -> ruckig -> joint command.
+
+:class:`ControlPipeline` is pure: the caller (the daemon's 500 Hz loop, or a Gymnasium env)
+passes the measured arm state, the raw F/T wrench and the time, and sends the returned joint
+command (``servoj``-style). It never sleeps, talks to a device or raises inside :meth:`tick`
+for expected conditions; those come back in :class:`PipelineOutput` (``status``, ``ik_ok``,
+``verdict``).
+
+Modes (:class:`ControlMode`):
+
+* ``POSITION``: ruckig toward a joint target (:meth:`set_joint_target`); no target = hold.
+* ``ADMITTANCE``: the variable admittance controller around a reference pose of the
+  controlled frame (:meth:`set_target_pose`, :meth:`set_pose_offset`); the reference moves
+  toward the target at most ``reference_speed_m_s`` / ``reference_speed_rad_s``.
+* ``PD_FORCE``: the PD force baseline (same reference handling).
+
+Frames: the controlled frame is ``controlled_frame`` (default ``"flange"``, the peg-carrying
+face of the end flange, whose origin is the centre of the peg pattern; ``"peg0"`` or
+``"tool0"`` also work). Poses are ``T_base_<controlled_frame>``; the wrench fed to the
+controllers is the external wrench at that frame's origin, base-aligned by default
+(``wrench.output_axes`` and ``admittance.offset_axes`` must agree).
+
+Switching modes, recovering from the watchdog and resetting a stop never make the command
+jump: the new reference is the pose of the current *command* (ruckig's state), the
+controller's offset starts at zero, and ruckig continues from its own position, velocity
+and acceleration. On a protective stop or an expired watchdog the output is ruckig's braking
+cycle (velocity interface, zero target speed), never the controller's; on an IK failure the
+last good joint target is held and ``ik_ok`` is False.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
+from pdlor.control.pd_force import PdForceConfig, PdForceController
+from pdlor.control.safety import SafetyConfig, SafetySupervisor, SafetyVerdict
+from pdlor.control.smoothing import JointSmoother, SmootherConfig
+from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
+from pdlor.errors import ConfigError, LifecycleError, LimitViolation
+from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
+
+
+class Kinematics(Protocol):
+    def fk(self, q_rad: np.ndarray, frame: str = "tool0") -> np.ndarray: ...
+
+    def ik(self, T_base_target: np.ndarray, q0_rad: np.ndarray, frame: str = "tool0", **kw: float): ...
+
+
+class ControlMode(enum.Enum):
+    POSITION = "position"
+    ADMITTANCE = "admittance"
+    PD_FORCE = "pd_force"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the control tick needs (nested tables in TOML)."""
+
+    admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
+    """Variable admittance controller."""
+    pd_force: PdForceConfig = field(default_factory=PdForceConfig)
+    """PD force baseline."""
+    wrench: WrenchProcessorConfig = field(default_factory=WrenchProcessorConfig)
+    """Wrench processing (the control point is filled from controlled_frame)."""
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    """Ruckig limits (its dt_s is replaced by control_dt_s)."""
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    """Safety supervisor limits."""
+    control_dt_s: float = 0.002
+    """Control period (s)."""
+    controlled_frame: str = "flange"
+    """Kinematic frame the controllers move: 'flange' (default), 'tool0', 'peg0'..."""
+    initial_mode: Literal["position", "admittance", "pd_force"] = "position"
+    """Mode at start."""
+    reference_speed_m_s: float = 0.05
+    """Speed at which the reference follows a new target pose (m/s)."""
+    reference_speed_rad_s: float = 0.3
+    """Angular speed at which the reference follows a new target pose (rad/s)."""
+    ik_max_iter: int = 30
+    """IK iterations per tick (warm-started from the last solution; 1-3 are typical)."""
+    ik_tol_m: float = 1e-6
+    """IK position tolerance (m)."""
+    ik_tol_rad: float = 1e-5
+    """IK orientation tolerance (rad)."""
+    ik_max_jump_rad: float = 0.2
+    """An IK solution further than this from the last one (any joint) counts as a failure
+    (branch flip near a singularity)."""
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.control_dt_s) and self.control_dt_s > 0):
+            raise ConfigError(f"control_dt_s must be > 0, got {self.control_dt_s}")
+        if self.admittance.offset_axes != self.wrench.output_axes:
+            raise ConfigError("admittance.offset_axes must equal wrench.output_axes")
+        if self.pd_force.wrench_axes != self.wrench.output_axes:
+            raise ConfigError("pd_force.wrench_axes must equal wrench.output_axes")
+        for name in ("reference_speed_m_s", "reference_speed_rad_s", "ik_max_jump_rad"):
+            if not (getattr(self, name) > 0):
+                raise ConfigError(f"{name} must be > 0")
+        if self.ik_max_iter < 1:
+            raise ConfigError("ik_max_iter must be >= 1")
+
+
+@dataclass(frozen=True)
+class PipelineOutput:
+    """Result of one tick."""
+
+    q_cmd_rad: np.ndarray | None
+    """Joint position command (6,) to send, None if nothing can be sent (no valid state)."""
+    dq_cmd_rad_s: np.ndarray | None
+    """Joint speed of the command (6,)."""
+    mode: ControlMode
+    verdict: SafetyVerdict
+    T_cmd_b: np.ndarray | None
+    """Controller's commanded pose T_base_ctrl (admittance/PD modes, when not stopping)."""
+    ik_ok: bool
+    """False when IK failed this tick (the last good target is held)."""
+    status: str
+    """'ok', 'stopping: ...', 'ik_failed: ...', 'target_rejected: ...', 'output_rejected: ...'
+    or 'invalid_state: ...'."""
+    stiffness: np.ndarray
+    """Stiffness K in force (6,): N/m, N*m/rad."""
+    wrench_ctrl: np.ndarray | None = None
+    """Processed external wrench at the control point (6,)."""
+
+
+def _step_toward(T_from: np.ndarray, T_to: np.ndarray, max_m: float, max_rad: float) -> np.ndarray:
+    """T_from moved toward T_to by at most max_m and max_rad (base frame)."""
+    out = T_to.copy()
+    d = T_to[:3, 3] - T_from[:3, 3]
+    n = float(np.linalg.norm(d))
+    if n > max_m:
+        out[:3, 3] = T_from[:3, 3] + d * (max_m / n)
+    rv = matrix_to_rotvec(T_to[:3, :3] @ T_from[:3, :3].T)
+    th = float(np.linalg.norm(rv))
+    if th > max_rad:
+        out[:3, :3] = rotvec_to_matrix(rv * (max_rad / th)) @ T_from[:3, :3]
+    return out
+
+
+class ControlPipeline:
+    """One control tick per :meth:`tick`; see the module docstring. Not thread-safe."""
+
+    def __init__(self, cfg: PipelineConfig | None, kinematics: Kinematics) -> None:
+        self.cfg = cfg or PipelineConfig()
+        c = self.cfg
+        self.kin = kinematics
+        self.frame = c.controlled_frame
+        q0 = np.zeros(6)
+        try:
+            T_b_ft0 = kinematics.fk(q0, "ft_sensor")
+            T_b_ctrl0 = kinematics.fk(q0, self.frame)
+            T_b_tool0 = kinematics.fk(q0, "tool0")
+        except Exception as e:  # unknown frame names
+            raise ConfigError(f"controlled_frame {self.frame!r}: {e}") from e
+        T_ft_ctrl = np.linalg.inv(T_b_ft0) @ T_b_ctrl0
+        self._T_tool0_ctrl = np.linalg.inv(T_b_tool0) @ T_b_ctrl0
+        wcfg = dataclasses.replace(
+            c.wrench,
+            ctrl_position_ft_m=tuple(float(v) for v in T_ft_ctrl[:3, 3]),
+            ctrl_rotvec_ft_rad=tuple(float(v) for v in matrix_to_rotvec(T_ft_ctrl[:3, :3])),
+        )
+        self.wrench = WrenchProcessor(wcfg)
+        self.admittance = AdmittanceController(c.admittance)
+        self.pd_force = PdForceController(c.pd_force)
+        self.smoother = JointSmoother(dataclasses.replace(c.smoother, dt_s=c.control_dt_s))
+        self.safety = SafetySupervisor(c.safety, kinematics)
+        self._mode = ControlMode(c.initial_mode)
+        self._initialized = False
+        self._stopping = False
+        self._keep_goal = False
+        self._q_ik = np.zeros(6)
+        self._q_joint_target: np.ndarray | None = None
+        self._goal = np.eye(4)
+        self._last_T_cmd: np.ndarray | None = None
+        self._ik_kw = {"tol_m": c.ik_tol_m, "tol_rad": c.ik_tol_rad, "max_iter": c.ik_max_iter}
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def mode(self) -> ControlMode:
+        return self._mode
+
+    @property
+    def controller(self) -> AdmittanceController | PdForceController:
+        """The Cartesian controller of the current mode (the admittance one in POSITION)."""
+        return self.pd_force if self._mode is ControlMode.PD_FORCE else self.admittance
+
+    @property
+    def initialized(self) -> bool:
+        return self._initialized
+
+    def _commanded_pose(self) -> np.ndarray:
+        return self.kin.fk(self.smoother.position, self.frame)
+
+    def _rereference_from_command(self, keep_goal: bool) -> None:
+        """Reference = pose of the current command; offsets zero; ruckig untouched."""
+        T = self._commanded_pose()
+        self.admittance.reset(T)
+        self.pd_force.reset(T)
+        self._q_ik = self.smoother.position
+        if not keep_goal:
+            self._goal = T.copy()
+
+    def feed_watchdog(self, now_s: float) -> None:
+        """A fresh client command arrived at now_s."""
+        self.safety.feed_watchdog(now_s)
+
+    def _feed(self, now_s: float | None) -> None:
+        if now_s is not None:
+            self.safety.feed_watchdog(now_s)
+
+    # ------------------------------------------------------------------ commands
+    def reset_reference(self, arm_state: object) -> None:
+        """(Re)start from the measured arm: ruckig at q (and dq), reference = FK(q), offsets
+        zero, no joint target (hold). Raises LimitViolation for a non-finite state."""
+        q = np.asarray(arm_state.q_rad, dtype=np.float64)  # type: ignore[attr-defined]
+        dq = getattr(arm_state, "dq_rad_s", None)
+        dq = np.zeros(6) if dq is None else np.asarray(dq, dtype=np.float64)
+        self.smoother.reset(q, dq)
+        T = self.kin.fk(q, self.frame)
+        self.admittance.reset(T)
+        self.pd_force.reset(T)
+        self._goal = T.copy()
+        self._q_ik = q.copy()
+        self._q_joint_target = None
+        self.wrench.reset_filter()
+        self._initialized = True
+        self._stopping = False
+
+    def select(self, mode: ControlMode | str) -> None:
+        """Switch mode without a jump: the new reference is the current commanded pose."""
+        mode = ControlMode(mode)
+        if mode is self._mode:
+            return
+        self._mode = mode
+        self._q_joint_target = None
+        if self._initialized:
+            self._rereference_from_command(keep_goal=False)
+
+    def set_joint_target(self, q_rad: np.ndarray, now_s: float | None = None) -> None:
+        """POSITION mode target (rad). Raises LimitViolation (NaN/inf/len/limits/workspace)
+        or LifecycleError (other mode); nothing is applied then."""
+        if self._mode is not ControlMode.POSITION:
+            raise LifecycleError(f"set_joint_target needs POSITION mode (now {self._mode.value})")
+        q = self.safety.validate_joint_command(q_rad)
+        self._q_joint_target = q.copy()
+        self._feed(now_s)
+
+    def set_target_pose(self, T_base: np.ndarray, now_s: float | None = None,
+                        frame: str | None = None) -> None:
+        """Target of the reference pose for ADMITTANCE/PD_FORCE. ``T_base`` is
+        T_base_<controlled_frame>, or T_base_tool0 with ``frame='tool0'``. Raises
+        LimitViolation (not a rigid transform, outside the workspace) or LifecycleError."""
+        if self._mode is ControlMode.POSITION:
+            raise LifecycleError("set_target_pose needs ADMITTANCE or PD_FORCE mode")
+        T = np.asarray(T_base, dtype=np.float64)
+        if frame is not None and frame != self.frame:
+            if frame != "tool0":
+                raise LimitViolation(f"set_target_pose: frame must be {self.frame!r} or 'tool0'")
+            if T.shape != (4, 4):
+                raise LimitViolation("set_target_pose: expected a 4x4 matrix")
+            T = T @ self._T_tool0_ctrl
+        self._goal = self.safety.validate_pose(T).copy()
+        self._feed(now_s)
+
+    def set_pose_offset(self, offset6: np.ndarray, now_s: float | None = None) -> None:
+        """Target = current reference displaced by [dp (m); dtheta (rad)] in the admittance's
+        offset axes (base-aligned by default)."""
+        if self._mode is ControlMode.POSITION:
+            raise LifecycleError("set_pose_offset needs ADMITTANCE or PD_FORCE mode")
+        o = np.asarray(offset6, dtype=np.float64)
+        if o.shape != (6,) or not np.all(np.isfinite(o)):
+            raise LimitViolation(f"pose offset: expected 6 finite values, got {offset6!r}")
+        ref = self.controller.reference
+        T = np.eye(4)
+        dR = rotvec_to_matrix(o[3:])
+        if self.cfg.admittance.offset_axes == "base":
+            T[:3, :3] = dR @ ref[:3, :3]
+            T[:3, 3] = ref[:3, 3] + o[:3]
+        else:
+            T[:3, :3] = ref[:3, :3] @ dR
+            T[:3, 3] = ref[:3, 3] + ref[:3, :3] @ o[:3]
+        self._goal = self.safety.validate_pose(T).copy()
+        self._feed(now_s)
+
+    def set_stiffness_action(self, a6: np.ndarray, now_s: float | None = None) -> None:
+        """Stiffness action in [0, 1]^6 for both Cartesian controllers. Raises LimitViolation
+        (NaN/inf/len/range, or a resulting K over safety.stiffness_max); never applied then."""
+        a = self.safety.validate_stiffness_action(a6)
+        ac = self.cfg.admittance
+        k = np.asarray(ac.k_min) + a * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
+        self.safety.validate_stiffness(k)
+        self.admittance.set_stiffness_action(a)
+        self.pd_force.set_stiffness_action(a)
+        self._feed(now_s)
+
+    def zero_wrench(self, wrench_ft: object, q_rad: np.ndarray) -> None:
+        """Take the F/T bias now (no contact!) at joint positions q_rad."""
+        w = wrench_ft.as_array() if hasattr(wrench_ft, "as_array") else np.asarray(wrench_ft, float)
+        self.wrench.zero(w, self.kin.fk(q_rad, "ft_sensor")[:3, :3])
+
+    def reset_safety(self) -> bool:
+        """Clear a latched stop (False while its cause persists). The next tick re-references
+        from the current command, holding position."""
+        return self.safety.reset()
+
+    # ------------------------------------------------------------------ the tick
+    def _out(self, q, dq, verdict, T, ik_ok, status, w) -> PipelineOutput:
+        return PipelineOutput(q, dq, self._mode, verdict, T, ik_ok, status,
+                              self.controller.stiffness, w)
+
+    def tick(self, arm_state: object, wrench_ft: object, now_s: float) -> PipelineOutput:
+        """One control period. ``arm_state``: an ArmState (q_rad, dq_rad_s, safety_mode);
+        ``wrench_ft``: the raw sensor Wrench (or a (6,) array) in the ft_sensor frame."""
+        dt = self.cfg.control_dt_s
+        q_meas = np.asarray(getattr(arm_state, "q_rad", np.full(6, np.nan)), dtype=np.float64)
+        state_ok = q_meas.shape == (6,) and bool(np.all(np.isfinite(q_meas)))
+        if not self._initialized:
+            if not state_ok:
+                v = self.safety.check(arm_state, None, now_s)
+                return self._out(None, None, v, None, False, "invalid_state: no finite joint state", None)
+            self.reset_reference(arm_state)
+        # 1. wrench processing
+        try:
+            w_raw = wrench_ft.as_array() if hasattr(wrench_ft, "as_array") else np.asarray(wrench_ft, float)
+        except (TypeError, ValueError):
+            w_raw = np.full(6, np.nan)
+        w_raw = np.asarray(w_raw, dtype=np.float64)
+        w_ok = w_raw.shape == (6,) and bool(np.all(np.isfinite(w_raw)))
+        w_ctrl = None
+        if state_ok and w_ok:
+            R_base_ft = self.kin.fk(q_meas, "ft_sensor")[:3, :3]
+            w_ctrl = self.wrench.process(w_raw, R_base_ft, dt)
+            w_check = self.wrench.external_ft
+        else:
+            w_check = np.full(6, np.nan)
+        # 2. safety
+        verdict = self.safety.check(arm_state, w_check, now_s)
+        if verdict.decelerate:
+            if verdict.protective_stop and not self._stopping:
+                self._q_joint_target = None  # never resume an old target after a stop
+            self._stopping = True
+            self._keep_goal = not verdict.protective_stop
+            q, dq = self.smoother.stop_update()
+            return self._out(q, dq, verdict, None, True, f"stopping: {verdict.reason}", w_ctrl)
+        if self._stopping:
+            self._rereference_from_command(keep_goal=self._keep_goal)
+            self._stopping = False
+        # 3. controller + IK
+        ik_ok = True
+        status = "ok"
+        T_cmd = None
+        if self._mode is ControlMode.POSITION:
+            target = self.smoother.position if self._q_joint_target is None else self._q_joint_target
+            ff = False
+        else:
+            ctrl = self.controller
+            ref = ctrl.reference
+            if not np.array_equal(ref, self._goal):
+                ctrl.set_reference(_step_toward(ref, self._goal, self.cfg.reference_speed_m_s * dt,
+                                                self.cfg.reference_speed_rad_s * dt))
+            T_cmd = ctrl.update(w_ctrl if w_ctrl is not None else np.zeros(6), dt)
+            ik = self.kin.ik(T_cmd, self._q_ik, self.frame, **self._ik_kw)
+            if not ik.success:
+                ik_ok = False
+                status = f"ik_failed: {ik.message}"
+            elif float(np.max(np.abs(ik.q_rad - self._q_ik))) > self.cfg.ik_max_jump_rad:
+                ik_ok = False
+                status = "ik_failed: solution jumped (branch flip or singularity)"
+            else:
+                why = self.safety.joint_command_violation(ik.q_rad, None, None)
+                if why is not None:
+                    status = f"target_rejected: {why}"
+                else:
+                    self._q_ik = ik.q_rad
+            target = self._q_ik
+            ff = True
+        # 4. ruckig
+        q_prev = self.smoother.position
+        q, dq = self.smoother.update(target, feedforward=ff)
+        why = self.safety.joint_command_violation(q, q_prev, dt, workspace=False)
+        if why is not None:
+            q, dq = self.smoother.stop_update()
+            status = f"output_rejected: {why}"
+        self._last_T_cmd = T_cmd
+        return self._out(q, dq, verdict, T_cmd, ik_ok, status, w_ctrl)
