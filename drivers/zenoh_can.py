@@ -1,0 +1,216 @@
+"""python-can interface ``pdlor_zenoh``: CAN frames carried over Eclipse Zenoh pub/sub.
+
+Lets a CAN driver and a simulated CAN device run in different processes (or hosts) without
+vcan/SocketCAN: every bus on the same ``channel`` publishes its frames on the Zenoh key
+``<key_prefix>/<channel>`` (default ``pdlor/can/<channel>``) and receives everybody else's.
+Registered through the ``can.interface`` entry point, so::
+
+    bus = can.Bus(interface="pdlor_zenoh", channel="ati0", connect=["tcp/127.0.0.1:7447"])
+
+Sessions are real Zenoh peers from :func:`pdlor.transport.zenoh_config` (multicast scouting
+off, only the given ``listen`` / ``connect`` endpoints). Delivery is reliable and ordered per
+publisher (congestion control BLOCK, express); there is no arbitration or bit-time model.
+
+Wire format of one frame (one Zenoh sample, little-endian, 23 bytes + data, no pickle)::
+
+    u8  version (1)
+    u8  flags: bit0 extended id, bit1 remote, bit2 error frame, bit3 FD, bit4 BRS, bit5 ESI
+    u8  dlc (the DLC field; len(data) may differ for remote frames)
+    8s  sender id (random per bus; a bus drops its own frames)
+    u32 arbitration id
+    f64 timestamp (sender's time.time(), seconds)
+    ... data (0..64 bytes)
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+import can
+from can import BusABC, CanInitializationError, CanOperationError, Message
+
+WIRE_VERSION = 1
+HEADER = struct.Struct("<BBB8sId")
+FLAG_EXTENDED = 0x01
+FLAG_REMOTE = 0x02
+FLAG_ERROR = 0x04
+FLAG_FD = 0x08
+FLAG_BRS = 0x10
+FLAG_ESI = 0x20
+DEFAULT_KEY_PREFIX = "pdlor/can"
+
+
+def encode_frame(msg: Message, sender: bytes, timestamp: float | None = None) -> bytes:
+    """One frame as bytes (see the module docstring)."""
+    flags = ((FLAG_EXTENDED if msg.is_extended_id else 0) | (FLAG_REMOTE if msg.is_remote_frame else 0)
+             | (FLAG_ERROR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0)
+             | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
+    ts = time.time() if timestamp is None else timestamp
+    return HEADER.pack(WIRE_VERSION, flags, msg.dlc & 0xFF, sender, msg.arbitration_id, ts) + bytes(msg.data)
+
+
+def decode_frame(buf: bytes, channel: Any = None) -> tuple[bytes, Message]:
+    """``(sender id, message)``; raises ValueError on a malformed buffer."""
+    if len(buf) < HEADER.size:
+        raise ValueError(f"zenoh CAN frame too short: {len(buf)} bytes")
+    version, flags, dlc, sender, aid, ts = HEADER.unpack_from(buf)
+    if version != WIRE_VERSION:
+        raise ValueError(f"zenoh CAN frame version {version}, expected {WIRE_VERSION}")
+    data = buf[HEADER.size:]
+    if len(data) > 64:
+        raise ValueError(f"zenoh CAN frame with {len(data)} data bytes")
+    msg = Message(timestamp=ts, arbitration_id=aid, is_extended_id=bool(flags & FLAG_EXTENDED),
+                  is_remote_frame=bool(flags & FLAG_REMOTE), is_error_frame=bool(flags & FLAG_ERROR),
+                  is_fd=bool(flags & FLAG_FD), bitrate_switch=bool(flags & FLAG_BRS),
+                  error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc, data=data, channel=channel,
+                  is_rx=True, check=False)
+    return sender, msg
+
+
+class ZenohCanBus(BusABC):
+    """A CAN bus whose frames travel over Zenoh.
+
+    :param channel: bus name; all buses with the same channel (and key prefix) see each
+        other's frames.
+    :param listen: Zenoh endpoints to listen on, e.g. ``["tcp/127.0.0.1:7447"]``.
+    :param connect: Zenoh endpoints to connect to.
+    :param session: an open ``zenoh.Session`` to use instead of opening one (not closed on
+        shutdown).
+    :param key_prefix: Zenoh key prefix (default ``pdlor/can``).
+    :param receive_own_messages: also deliver this bus's own frames (``is_rx=False``).
+    :param rx_queue_size: frames buffered for :meth:`recv`; the oldest are dropped beyond it
+        (counted in :attr:`rx_dropped`).
+    :param wait_for_peer_s: block up to this long in ``__init__`` until another bus on the
+        channel is reachable (0: don't wait). Raises CanInitializationError on expiry.
+    :param shared_memory: Zenoh shared-memory transport (loopback only).
+    """
+
+    def __init__(self, channel: Any = "can0", can_filters: Any = None, *, listen: Sequence[str] = (),
+                 connect: Sequence[str] = (), session: Any = None, key_prefix: str = DEFAULT_KEY_PREFIX,
+                 receive_own_messages: bool = False, rx_queue_size: int = 100_000,
+                 wait_for_peer_s: float = 0.0, shared_memory: bool = False, **kwargs: Any) -> None:
+        try:
+            import zenoh
+        except ImportError as e:
+            raise can.CanInterfaceNotImplementedError("eclipse-zenoh is not installed") from e
+        from pdlor.transport import zenoh_config
+
+        if isinstance(listen, str):
+            listen = [listen]
+        if isinstance(connect, str):
+            connect = [connect]
+        self._zchannel = str(channel)
+        self._key = f"{key_prefix}/{self._zchannel}"
+        self._sender = os.urandom(8)
+        self._receive_own = bool(receive_own_messages)
+        self._rx: deque[Message] = deque()
+        self._rx_max = max(1, int(rx_queue_size))
+        self._cond = threading.Condition()
+        self._closed = False
+        self.rx_dropped = 0
+        """Frames discarded because the receive queue was full."""
+        self.rx_malformed = 0
+        """Samples on the key that were not valid frames."""
+        self._own_session = session is None
+        try:
+            self._session = session if session is not None else zenoh.open(
+                zenoh_config(list(listen), list(connect), shared_memory=shared_memory))
+            self._pub = self._session.declare_publisher(
+                self._key, congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.REAL_TIME, express=True)
+            self._sub = self._session.declare_subscriber(self._key, self._on_sample)
+        except Exception as e:  # zenoh raises its own ZError
+            self._close_transport()
+            raise CanInitializationError(f"pdlor_zenoh: cannot open channel {self._zchannel!r}: {e}") from e
+        if wait_for_peer_s > 0:
+            deadline = time.monotonic() + wait_for_peer_s
+            while not self._pub.matching_status.matching:
+                if time.monotonic() > deadline:
+                    self._close_transport()
+                    raise CanInitializationError(
+                        f"pdlor_zenoh: no peer on channel {self._zchannel!r} within {wait_for_peer_s} s "
+                        f"(listen={list(listen)}, connect={list(connect)})")
+                time.sleep(0.005)
+        self.channel_info = f"Zenoh key {self._key} (listen={list(listen)}, connect={list(connect)})"
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # -------------------------------------------------------------- transport
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            sender, msg = decode_frame(sample.payload.to_bytes(), self._zchannel)
+        except ValueError:
+            self.rx_malformed += 1
+            return
+        if sender == self._sender:
+            if not self._receive_own:
+                return
+            msg.is_rx = False
+        with self._cond:
+            if len(self._rx) >= self._rx_max:
+                self._rx.popleft()
+                self.rx_dropped += 1
+            self._rx.append(msg)
+            self._cond.notify()
+
+    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+        with self._cond:
+            if not self._rx:
+                if self._closed:
+                    raise CanOperationError("pdlor_zenoh: bus is shut down")
+                if timeout is None:
+                    while not self._rx and not self._closed:
+                        self._cond.wait()
+                elif timeout > 0:
+                    self._cond.wait_for(lambda: self._rx or self._closed, timeout)
+                if not self._rx:
+                    return None, False
+            return self._rx.popleft(), False
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        if self._closed:
+            raise CanOperationError("pdlor_zenoh: bus is shut down")
+        try:
+            self._pub.put(encode_frame(msg, self._sender))
+        except Exception as e:
+            raise CanOperationError(f"pdlor_zenoh: send failed: {e}") from e
+
+    @property
+    def peer_connected(self) -> bool:
+        """True while another bus on this channel is reachable."""
+        return (not self._closed) and bool(self._pub.matching_status.matching)
+
+    def _close_transport(self) -> None:
+        for name in ("_sub", "_pub"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                try:
+                    obj.undeclare()
+                except Exception:  # noqa: BLE001 - best effort during teardown
+                    pass
+                setattr(self, name, None)
+        sess = getattr(self, "_session", None)
+        if sess is not None and self._own_session:
+            try:
+                sess.close()
+            except Exception:  # noqa: BLE001
+                pass
+        self._session = None
+
+    def shutdown(self) -> None:
+        """Close the Zenoh publisher, subscriber and (own) session. Idempotent."""
+        if self._closed:
+            return
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        try:
+            self._close_transport()
+        finally:
+            super().shutdown()
