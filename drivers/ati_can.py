@@ -253,7 +253,8 @@ class AtiCanForceTorque(ForceTorqueSensor):
             msg = bus.recv(0.0)
             if msg is None:
                 return
-            self._classify(msg)
+            if self._classify(msg) is not None:
+                self.frames_unexpected += 1  # e.g. a late answer to a poll that timed out
 
     def _classify(self, msg: Any) -> int | None:
         """The opcode of a frame that belongs to this sensor and has a valid answer length;
@@ -282,9 +283,10 @@ class AtiCanForceTorque(ForceTorqueSensor):
         except can.CanError as e:
             raise NotConnectedError(f"{self.name}: {step}: CAN send failed: {e}") from e
 
-    def _collect(self, expect: list[int], deadline: float, step: str) -> list[bytes]:
-        """Receive the answers on ``expect`` opcodes, in order, before ``deadline``
+    def _collect(self, expect: list[int], t0: float, timeout_s: float, step: str) -> list[bytes]:
+        """Receive the answers on ``expect`` opcodes, in order, within ``timeout_s`` of ``t0``
         (perf_counter seconds)."""
+        deadline = t0 + timeout_s
         bus = self._bus
         out: list[bytes] = []
         i = 0
@@ -293,7 +295,7 @@ class AtiCanForceTorque(ForceTorqueSensor):
             msg = bus.recv(remaining) if remaining > 0 else None
             if msg is None:
                 self.timeouts += 1
-                ms = 1000.0 * (self.config.read_timeout_s if step == "read" else self.config.startup_step_timeout_s)
+                ms = 1000.0 * timeout_s
                 raise DeviceTimeoutError(
                     f"{self.name}: {step}: no answer on id {self._ids[expect[i]]:#05x} within "
                     f"{ms:.0f} ms (sensor powered? base id {self.config.base_id:#x}? bit rate?)")
@@ -316,8 +318,8 @@ class AtiCanForceTorque(ForceTorqueSensor):
             self._require_bus(step)
             self._drain()
             self._send(self._message(op, data), step)
-            return self._collect(expect, time.perf_counter() + self.config.startup_step_timeout_s,
-                                 f"start-up step '{step}'")
+            return self._collect(expect, time.perf_counter(), self.config.startup_step_timeout_s,
+                                 f"step '{step}'")
 
     def _require_bus(self, op: str) -> None:
         if self._bus is None:
@@ -332,7 +334,7 @@ class AtiCanForceTorque(ForceTorqueSensor):
             self._drain()
             t0 = time.perf_counter()
             self._send(self._read_sg_msg, step)
-            a, b = self._collect([Opcode.READ_SG, Opcode.READ_SG_2], t0 + timeout_s, step)
+            a, b = self._collect([Opcode.READ_SG, Opcode.READ_SG_2], t0, timeout_s, step)
             self.polls += 1
         status, sg = codec.decode_sg_answer(a, b)
         self.last_status = status
@@ -397,6 +399,21 @@ class AtiCanForceTorque(ForceTorqueSensor):
         return codec.decode_diag_adc(self._transact(
             f"read diagnostic ADC {index}", Opcode.READ_DIAG_ADC,
             codec.encode_read_diag_adc_request(index), [Opcode.READ_DIAG_ADC])[0])
+
+    def write_base_id(self, base_id: int) -> None:
+        """Store a new base id in the board (acknowledged by an empty frame). It takes effect
+        at the next power-up; this driver keeps using the configured one until then."""
+        self._require_readable()
+        codec.decode_empty_ack("set base id", self._transact(
+            "set base id", Opcode.SET_BASE_ID, codec.encode_set_base_id(base_id), [Opcode.SET_BASE_ID])[0])
+
+    def write_bitrate(self, bitrate: int) -> None:
+        """Store a new CAN bit rate (2 Mbit/s / integer) in the board; effective at the next
+        power-up, when the interface must be switched to it too."""
+        self._require_readable()
+        code = codec.baud_code(bitrate)
+        codec.decode_empty_ack("set baud rate", self._transact(
+            "set baud rate", Opcode.SET_BAUD, codec.encode_set_baud(code), [Opcode.SET_BAUD])[0])
 
     def reset_and_restart(self, settle_s: float = 0.010) -> None:
         """Send Reset (no answer), wait ``settle_s``, then redo the whole start-up sequence

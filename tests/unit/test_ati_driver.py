@@ -1,0 +1,310 @@
+"""AtiCanForceTorque against the simulated NETCANOEM board on python-can's in-process
+``virtual`` bus: start-up, conversion, status bits, junk frames, timeouts."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+from pdlor.drivers import ati_can_codec as codec
+from pdlor.drivers.ati_can import AtiCanConfig, AtiCanForceTorque, AtiGaugeSaturated, AtiSensorFault
+from pdlor.errors import ConfigError, DeviceTimeoutError, LifecycleError, ProtocolError
+from pdlor.sim_hardware.ati_sim import SimAtiNetCanOem, SimCalibration
+
+LOAD = np.array([12.0, -7.5, -30.0, 0.4, -0.25, 0.12])  # N, N*m in ft_sensor
+
+
+class Cell:
+    """Wrench the simulated sensor feels (settable by the test)."""
+
+    def __init__(self) -> None:
+        self.w = np.zeros(6)
+
+    def __call__(self) -> np.ndarray:
+        return self.w
+
+
+@pytest.fixture
+def rig(request):
+    """(sim, make_driver, cell). Each test gets its own virtual channel."""
+    channel = f"ati-{uuid.uuid4().hex}"
+    buses = []
+
+    def bus(**kw):
+        b = can.Bus(interface="virtual", channel=channel, ignore_config=True, **kw)
+        buses.append(b)
+        return b
+
+    cell = Cell()
+    kwargs = getattr(request, "param", {})
+    sim = SimAtiNetCanOem(bus(), cell, **kwargs).start()
+    drivers = []
+
+    def make(config: AtiCanConfig | None = None, **bus_kw) -> AtiCanForceTorque:
+        d = AtiCanForceTorque(config or AtiCanConfig(), bus=bus(**bus_kw))
+        drivers.append(d)
+        return d
+
+    make.bus = bus
+    yield sim, make, cell
+    for d in drivers:
+        d.shutdown()
+    sim.stop()
+    for b in buses:
+        b.shutdown()
+
+
+def one_count_tolerance(driver: AtiCanForceTorque) -> np.ndarray:
+    """Per-axis error allowed by one gauge count of rounding on every gauge."""
+    return np.abs(driver.matrix_si).sum(axis=1)
+
+
+def test_startup_reads_calibration_and_recovers_known_wrench(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    cal = d.calibration
+    assert cal.serial == "FT45123" and cal.firmware == (3, 8, 1) and cal.slot == 0
+    assert cal.counts_per_force == 1_000_000 and cal.force_unit.name == "N" and cal.torque_unit.name == "N-m"
+    np.testing.assert_array_equal(cal.matrix, sim.calibrations[0].matrix)
+    d.zero()
+    cell.w = LOAD.copy()
+    w = d.read()
+    assert w.frame == "ft_sensor"
+    err = np.abs(w.as_array() - LOAD)
+    assert np.all(err <= one_count_tolerance(d)), (err, one_count_tolerance(d))
+    # without the bias the gauge offset of the board shows up as a wrench
+    assert np.abs(d.matrix_si @ sim.gauge_offset_counts).max() > 10 * one_count_tolerance(d).max()
+
+
+@pytest.mark.parametrize("rig", [{"calibrations": {0: SimCalibration.mini45_like(
+    seed=3, force_unit_code=1, torque_unit_code=1, counts_per_force=4_000_000, counts_per_torque=250_000)}}],
+    indirect=True)
+def test_imperial_calibration_converted_to_si(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    assert d.calibration.force_unit.name == "lbf" and d.calibration.torque_unit.name == "lbf-in"
+    assert (d.calibration.counts_per_force, d.calibration.counts_per_torque) == (4_000_000, 250_000)
+    d.zero()
+    cell.w = LOAD.copy()
+    err = np.abs(d.read().as_array() - LOAD)
+    assert np.all(err <= one_count_tolerance(d))
+
+
+@pytest.mark.parametrize("rig", [{"calibrations": {0: SimCalibration.mini45_like(0),
+                                                   3: SimCalibration.mini45_like(7, torque_unit_code=4)}}],
+                         indirect=True)
+def test_selects_configured_slot_and_empty_slot_reports_bad_calibration(rig):
+    sim, make, cell = rig
+    d = make(AtiCanConfig(calibration_slot=3))
+    d.configure()
+    assert sim.slot == 3 and d.calibration.torque_unit.name == "N-mm"
+    np.testing.assert_array_equal(d.calibration.matrix, sim.calibrations[3].matrix)
+    d.shutdown()
+    bad = make(AtiCanConfig(calibration_slot=5))  # nothing stored in slot 5
+    with pytest.raises(ProtocolError, match="slot 5 is invalid"):  # the board sends zeros
+        bad.configure()
+
+
+@pytest.mark.parametrize("rig", [{"firmware": (3, 6, 0)}], indirect=True)
+def test_old_firmware_uses_1e6_and_needs_configured_units(rig):
+    sim, make, cell = rig
+    with pytest.raises(ConfigError, match="legacy_force_unit_code"):
+        make().configure()
+    d = make(AtiCanConfig(legacy_force_unit_code=2, legacy_torque_unit_code=3))
+    d.configure()
+    assert not d.calibration.counts_per_unit_from_sensor
+    assert d.calibration.counts_per_force == codec.LEGACY_COUNTS_PER_UNIT
+    d.zero()
+    cell.w = LOAD.copy()
+    assert np.all(np.abs(d.read().as_array() - LOAD) <= one_count_tolerance(d))
+
+
+def test_unknown_unit_code_is_refused(rig):
+    sim, make, cell = rig
+    sim.calibrations[0].force_unit_code = 9
+    with pytest.raises(ProtocolError, match="unknown ATI force unit code 9"):
+        make().configure()
+
+
+@pytest.mark.parametrize("bit", [codec.Status.SUPPLY_LOW, codec.Status.BAD_ACTIVE_CALIBRATION,
+                                 codec.Status.TEMPERATURE_HIGH, codec.Status.EEPROM_FAILURE])
+def test_critical_status_bits_raise_on_every_sample(rig, bit):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    d.read()
+    sim.status_bits = int(bit)
+    for _ in range(3):
+        with pytest.raises(AtiSensorFault) as ei:
+            d.read()
+        assert ei.value.status & bit and ei.value.status & codec.Status.ANY_ERROR
+        assert bit.name in str(ei.value)
+    sim.status_bits = 0
+    d.read()
+    assert d.faults == 3
+
+
+def test_warning_bits_are_recorded_not_raised(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    sim.status_bits = int(codec.Status.WATCHDOG_RESET)
+    d.read()
+    assert d.last_status & codec.Status.WATCHDOG_RESET and d.status_warnings == 1
+
+
+def test_status_fault_at_startup_names_the_bit(rig):
+    sim, make, cell = rig
+    sim.status_bits = int(codec.Status.SUPPLY_HIGH)
+    with pytest.raises(AtiSensorFault, match="SUPPLY_HIGH"):
+        make().configure()
+
+
+def test_saturated_gauge_raises(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    sim.force_gauge(2, codec.GAUGE_MAX)
+    with pytest.raises(AtiGaugeSaturated) as ei:
+        d.read()
+    assert ei.value.gauges == (2,)
+    sim.force_gauge(2, None)
+    d.read()
+    cell.w = np.array([0, 0, 2000.0, 0, 0, 0])  # far beyond a Mini45's range: gauges clip
+    with pytest.raises(AtiGaugeSaturated):
+        d.read()
+
+
+def test_wrong_length_and_unknown_id_frames_are_counted_and_ignored(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    d.zero()
+    cell.w = LOAD.copy()
+    sim.inject_before_answer([(0x200, bytes(3)), (0x201, bytes(8)), (0x123, b"\x01\x02"), (0x20A, b""),
+                              (0x7FF, bytes(8))])
+    w = d.read()
+    assert np.all(np.abs(w.as_array() - LOAD) <= one_count_tolerance(d))
+    assert d.frames_wrong_length == 2
+    assert d.frames_unknown_id == 3  # foreign 0x123, unused opcode 0xA, foreign 0x7FF
+
+
+def test_sensor_that_stops_answering_raises_within_timeout(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    d.read()
+    sim.silent = True
+    t0 = time.perf_counter()
+    with pytest.raises(DeviceTimeoutError, match="10 ms"):
+        d.read()
+    elapsed = time.perf_counter() - t0
+    assert 0.009 <= elapsed < 1.0  # waited its 10 ms deadline, did not hang
+    assert isinstance(DeviceTimeoutError("x"), TimeoutError)
+    sim.silent = False
+    d.read()
+    assert d.timeouts == 1
+
+
+def test_dropped_and_late_answers_do_not_poison_later_samples(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    d.zero()
+    sim.drop_answers(1)
+    with pytest.raises(DeviceTimeoutError):
+        d.read()
+    sim.answer_delay_s = 0.03  # answers arrive after the 10 ms deadline
+    with pytest.raises(DeviceTimeoutError):
+        d.read()
+    sim.answer_delay_s = 0.0
+    time.sleep(0.05)  # the late pair is now queued at the driver
+    cell.w = LOAD.copy()
+    w = d.read()  # must not return the stale (unloaded) late answer
+    assert np.all(np.abs(w.as_array() - LOAD) <= one_count_tolerance(d))
+    assert d.frames_unexpected == 2
+
+
+def test_startup_step_timeout_names_the_step(rig):
+    sim, make, cell = rig
+    sim.silent = True
+    with pytest.raises(DeviceTimeoutError, match="set active calibration"):
+        make(AtiCanConfig(startup_step_timeout_s=0.02)).configure()
+
+
+def test_own_frames_are_not_mistaken_for_answers(rig):
+    """With receive_own_messages the interface echoes our requests (is_rx False); the
+    calibration request is byte-identical to its echo, so it must be skipped."""
+    sim, make, cell = rig
+    sim.silent = True
+    d = make(AtiCanConfig(startup_step_timeout_s=0.02), receive_own_messages=True)
+    with pytest.raises(DeviceTimeoutError, match="set active calibration"):
+        d.configure()
+    sim.silent = False
+    d2 = make(receive_own_messages=True)
+    d2.configure()
+    d2.read()
+
+
+def test_base_id_and_bitrate_change_apply_after_power_cycle(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    d.write_base_id(0x21)
+    d.write_bitrate(1_000_000)
+    assert sim.pending_base_id == 0x21 and sim.pending_bitrate == 1_000_000
+    d.read()  # still on 0x20 until power-up
+    sim.power_cycle()
+    assert sim.base_id == 0x21 and sim.bitrate == 1_000_000
+    with pytest.raises(DeviceTimeoutError):
+        d.read()
+    d21 = make(AtiCanConfig(base_id=0x21))
+    d21.configure()
+    d21.read()
+
+
+@pytest.mark.parametrize("rig", [{"calibrations": {0: SimCalibration.mini45_like(0),
+                                                   2: SimCalibration.mini45_like(2)}}], indirect=True)
+def test_reset_is_silent_and_restart_reselects_slot(rig):
+    sim, make, cell = rig
+    d = make(AtiCanConfig(calibration_slot=2))
+    d.configure()
+    d.reset_and_restart()
+    assert sim.resets == 1 and sim.slot == 2
+    d.read()
+    assert d.read_diagnostic_adc(2) == 25000
+
+
+def test_zero_averages_noisy_samples(rig):
+    sim, make, cell = rig
+    sim.noise_counts_std = 3.0
+    d = make(AtiCanConfig(bias_samples=64))
+    d.configure()
+    d.zero()
+    np.testing.assert_allclose(d.bias_counts, sim.gauge_offset_counts, atol=2.0)
+
+
+def test_lifecycle_gating(rig):
+    sim, make, cell = rig
+    d = make()
+    with pytest.raises(LifecycleError):
+        d.read()
+    d.activate()
+    d.read()
+    d.shutdown()
+    with pytest.raises(LifecycleError):
+        d.read()
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError):
+        AtiCanConfig(base_id=0x80)
+    with pytest.raises(ConfigError):
+        AtiCanConfig(read_timeout_s=0.0)
+    with pytest.raises(ConfigError):
+        AtiCanConfig(calibration_slot=16)
