@@ -1,0 +1,496 @@
+"""Millimetre-scale PyBullet contact cell for multi-peg-in-hole (perf_probe.md section 4b).
+
+Why a separate cell: at 0.07 mm radial clearance a metre-scale PyBullet world is not believable
+(collision margins act as a 0.3-0.9 mm chamfer). This cell runs its own PyBullet client in
+millimetres: lengths in mm, masses in kg, so forces are in kg*mm/s^2 (= 1e-3 N) and torques in
+kg*mm^2/s^2 (= 1e-6 N*m). Every value crossing this module's API is SI (m, N, N*m, s); the scaling
+happens here only.
+
+Bodies
+------
+* **Tools** (static, one per :class:`ToolSpec`): a tool flange face with blind holes, each hole a
+  compound of ``polygon_sides`` boxes (inscribed polygon) plus a bottom plate
+  (:mod:`pdlor.sim_hardware.tool_geometry`).
+* **Gantry** (fixed-base multibody): prismatic x, y, z and revolute x, y, z joints whose links all
+  sit at the end-flange origin (the rotation pivot), then a FIXED joint at the F/T sensor's
+  measurement frame carrying the payload (sensor tool plate + end flange disc + pegs). The joints
+  are POSITION_CONTROL motors with finite gains and force/torque limits: a stiff, force-limited
+  position-controlled robot ("gantry" drive of the probe; a user-constraint drive is not believable
+  at this scale). Compliance comes from whatever computes the commanded pose (the admittance
+  controller), so the stiffness it is given really sets the contact forces.
+
+F/T reading
+-----------
+``enableJointForceTorqueSensor`` on the fixed sensor joint gives the joint reaction; it is
+converted to pdlor's convention (:mod:`pdlor.control.wrench`): the wrench the tool side (payload
+plus environment) exerts on the sensor, at the ``ft_sensor`` origin, in ``ft_sensor`` axes, N and
+N*m. At rest with no contact it is the payload's weight. It includes the payload's inertia
+(as a real sensor does).
+
+Frames: ``T_base_cell`` places the cell's world (z up) in the robot base frame; the end flange,
+sensor and peg frames are those of :mod:`pdlor.kinematics` (``flange``, ``ft_sensor``, ``peg<i>``),
+with the sensor ``ToolGeometry.flange_offset_m - ft_offset_m`` behind the flange face along z.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pdlor.errors import ConfigError, LimitViolation
+from pdlor.kinematics import ToolGeometry
+from pdlor.sim_hardware.tool_geometry import (
+    T_TOOL_FLANGE_GOAL,
+    PegHoleGeometry,
+    hole_boxes,
+    tool_hole_positions_m,
+)
+
+S = 1000.0
+"""Length scale: cell units per metre (millimetres)."""
+_F = S  # N -> kg*mm/s^2
+_T = S * S  # N*m -> kg*mm^2/s^2
+_GRAVITY_M_S2 = 9.80665
+_MAX_COMPOUND = 16  # PyBullet's limit on children of one compound collision shape
+
+# Gantry frame G: the cell frame rotated by pi about x, so that G's z points down (the
+# insertion direction of a flange whose pegs point down).
+_R_CELL_G = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    """One tool on the rack: its pose in the cell and its hole geometry."""
+
+    position_cell_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Centre of the tool flange's top face in the cell frame, m."""
+    yaw_rad: float = 0.0
+    """Rotation of the tool about the cell's z axis, rad."""
+    geometry: PegHoleGeometry = field(default_factory=PegHoleGeometry)
+    """Peg/hole dimensions (Table 2 by default)."""
+
+
+@dataclass(frozen=True)
+class ContactCellConfig:
+    """Physics and drive parameters of the contact cell (SI; scaled to mm internally)."""
+
+    time_step_s: float = 0.0005
+    """Physics time step. perf_probe 4b: <= 0.5 ms (or 1 ms with 200 solver iterations)."""
+    solver_iterations: int = 50
+    """PyBullet numSolverIterations."""
+    contact_processing_threshold_m: float = 0.0
+    """Contact points farther apart than this are not given to the solver (PyBullet
+    contactProcessingThreshold). The 0.07 mm clearance is inside Bullet's contact-breaking
+    distance, so without it every wall box of an occupied hole loads the solver: 0 doubles speed."""
+    friction: float = 0.3
+    """Coulomb friction coefficient peg/hole (steel on steel, dry-ish)."""
+    payload_mass_kg: float = 0.30
+    """Mass below the sensor's measurement plane: sensor tool plate, end flange, pegs."""
+    payload_com_flange_m: tuple[float, float, float] = (0.0, 0.0, -0.004)
+    """Payload centre of mass in the flange frame, m (inside the flange disc)."""
+    payload_inertia_kgm2: tuple[float, float, float] = (1.5e-4, 1.5e-4, 2.7e-4)
+    """Payload principal inertia about its centre of mass, kg*m^2."""
+    carriage_mass_kg: float = 0.1
+    """Mass of each intermediate gantry link (it does not load the sensor)."""
+    drive_force_limit_n: tuple[float, float, float] = (200.0, 200.0, 200.0)
+    """Force limits of the prismatic drive joints along the flange-down gantry axes x, y, z
+    (z = insertion), N: what the position-controlled 'robot' can push before it gives way."""
+    drive_torque_limit_nm: float = 40.0
+    """Torque limit of each revolute drive joint, N*m."""
+    drive_position_gain: float = 0.2
+    """POSITION_CONTROL positionGain (fraction of the error closed per step)."""
+    drive_velocity_gain: float = 1.0
+    """POSITION_CONTROL velocityGain."""
+    max_flange_speed_m_s: float = 0.2
+    """Commanded-pose rate limit applied per physics step (keeps a bad command from tunnelling)."""
+    max_flange_rate_rad_s: float = 2.0
+    """Commanded-orientation rate limit per physics step, rad/s."""
+
+    def __post_init__(self) -> None:
+        if not (0 < self.time_step_s <= 0.002):
+            raise ConfigError(f"time_step_s must be in (0, 2 ms], got {self.time_step_s}")
+        if self.solver_iterations < 1:
+            raise ConfigError("solver_iterations must be >= 1")
+        if len(self.drive_force_limit_n) != 3 or min(self.drive_force_limit_n) <= 0:
+            raise ConfigError("drive_force_limit_n must be 3 values > 0")
+        for name in ("payload_mass_kg", "carriage_mass_kg",
+                     "drive_torque_limit_nm", "drive_position_gain", "max_flange_speed_m_s",
+                     "max_flange_rate_rad_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be > 0, got {v}")
+
+
+def _quat_from_matrix(R: np.ndarray) -> list[float]:
+    from pdlor.geometry import matrix_to_quat
+
+    return [float(v) for v in matrix_to_quat(R)]
+
+
+def _euler_xyz(R: np.ndarray) -> tuple[float, float, float]:
+    """Angles (a, b, c) with R = Rx(a) Ry(b) Rz(c) (the gantry's revolute chain)."""
+    b = math.asin(max(-1.0, min(1.0, R[0, 2])))
+    a = math.atan2(-R[1, 2], R[2, 2])
+    c = math.atan2(-R[0, 1], R[0, 0])
+    return a, b, c
+
+
+def _rot_xyz(a: float, b: float, c: float) -> np.ndarray:
+    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
+    Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    Rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
+    return Rx @ Ry @ Rz
+
+
+class ContactCell:
+    """The millimetre-scale contact world. Not thread-safe; one PyBullet client per instance.
+
+    Use standalone (``set_flange_command`` + ``step_physics``, or :meth:`step`) or hosted by the
+    metre-scale arm world, which calls :meth:`step` once per arm-physics step.
+    """
+
+    def __init__(
+        self,
+        tools: list[ToolSpec] | tuple[ToolSpec, ...] = (ToolSpec(),),
+        config: ContactCellConfig | None = None,
+        tool_geometry: ToolGeometry | None = None,
+        T_base_cell: np.ndarray | None = None,
+    ) -> None:
+        import pybullet as pb
+
+        self._pb = pb
+        self.cfg = config or ContactCellConfig()
+        self.tool_geometry = tool_geometry or ToolGeometry()
+        if not tools:
+            raise ConfigError("at least one ToolSpec is required")
+        self.tools = list(tools)
+        self.T_base_cell = np.eye(4) if T_base_cell is None else np.asarray(T_base_cell, float).copy()
+        self._T_cell_base = np.linalg.inv(self.T_base_cell)
+        self.peg_xy_m = np.asarray(self.tool_geometry.peg_positions_m, dtype=np.float64)
+        self.n_pegs = len(self.peg_xy_m)
+        g0 = self.tools[0].geometry
+        self.geometry = g0
+        # sensor frame relative to the flange frame (same axes, -z offset)
+        self.ft_in_flange_m = -(self.tool_geometry.flange_offset_m - self.tool_geometry.ft_offset_m)
+        self._cid = pb.connect(pb.DIRECT)
+        c = self._cid
+        pb.setGravity(0, 0, -_GRAVITY_M_S2 * S, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=self.cfg.time_step_s,
+                                     numSolverIterations=self.cfg.solver_iterations,
+                                     numSubSteps=0, physicsClientId=c)
+        self.sim_time_s = 0.0
+        self._tool_ids: list[list[int]] = []
+        self.T_cell_tool: list[np.ndarray] = []
+        for spec in self.tools:
+            self._tool_ids.append(self._make_tool(spec))
+            self.T_cell_tool.append(self._tool_matrix(spec.position_cell_m, spec.yaw_rad))
+        self._make_gantry()
+        self._cmd_q = np.zeros(6)
+        self._cmd_target = np.zeros(6)
+        self._have_cmd = False
+        self._last_wrench_ft = np.zeros(6)
+        # flange over the first tool, 20 mm up
+        T = self.goal_flange_pose_cell(0)
+        T[2, 3] += 0.02
+        self.reset_flange(T, frame="cell")
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def _tool_matrix(pos: tuple[float, float, float], yaw: float) -> np.ndarray:
+        T = np.eye(4)
+        c, s = math.cos(yaw), math.sin(yaw)
+        T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        T[:3, 3] = pos
+        return T
+
+    def _make_tool(self, spec: ToolSpec) -> list[int]:
+        """Static bodies of one tool. PyBullet caps a compound shape at 16 children, so the boxes
+        go into several static bodies that share the tool pose."""
+        pb, c = self._pb, self._cid
+        holes = tool_hole_positions_m(self.tool_geometry.peg_positions_m)
+        boxes = [b for xy in holes for b in hole_boxes(spec.geometry, xy)]
+        T = self._tool_matrix(spec.position_cell_m, spec.yaw_rad)
+        bodies = []
+        for i0 in range(0, len(boxes), _MAX_COMPOUND):
+            chunk = boxes[i0:i0 + _MAX_COMPOUND]
+            col = pb.createCollisionShapeArray(
+                shapeTypes=[pb.GEOM_BOX] * len(chunk),
+                halfExtents=[[h * S for h in b.half_extents_m] for b in chunk],
+                collisionFramePositions=[[p * S for p in b.center_m] for b in chunk],
+                collisionFrameOrientations=[list(b.quat_xyzw) for b in chunk],
+                physicsClientId=c,
+            )
+            body = pb.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=col,
+                                      basePosition=(T[:3, 3] * S).tolist(),
+                                      baseOrientation=_quat_from_matrix(T[:3, :3]),
+                                      physicsClientId=c)
+            pb.changeDynamics(body, -1, lateralFriction=self.cfg.friction,
+                              contactProcessingThreshold=self.cfg.contact_processing_threshold_m * S,
+                              physicsClientId=c)
+            bodies.append(body)
+        return bodies
+
+    def _make_gantry(self) -> None:
+        pb, c, cfg = self._pb, self._cid, self.cfg
+        g = self.geometry
+        tg = self.tool_geometry
+        r_peg = g.peg_diameter_m / 2 * S
+        L = g.peg_length_m * S
+        d = -self.ft_in_flange_m * S  # sensor -> flange face distance (mm), along +z
+        fr, ft = g.end_flange_radius_m * S, g.end_flange_thickness_m * S
+        # payload link frame = sensor frame; flange face at z = +d; pegs from d to d + L.
+        shapes = [pb.GEOM_CYLINDER] + [pb.GEOM_CYLINDER] * self.n_pegs
+        radii = [fr] + [r_peg] * self.n_pegs
+        lengths = [ft] + [L] * self.n_pegs
+        pos = [[0.0, 0.0, d - ft / 2]] + [[x * S, y * S, d + L / 2] for x, y in tg.peg_positions_m]
+        payload_col = pb.createCollisionShapeArray(
+            shapeTypes=shapes, radii=radii, lengths=lengths, collisionFramePositions=pos,
+            physicsClientId=c)
+        com = np.asarray(cfg.payload_com_flange_m) * S + np.array([0.0, 0.0, d])
+        self._com_link_m = com / S
+        m_c = cfg.carriage_mass_kg
+        n = 7
+        P, R = pb.JOINT_PRISMATIC, pb.JOINT_REVOLUTE
+        self._gantry = pb.createMultiBody(
+            baseMass=0.0, baseCollisionShapeIndex=-1, basePosition=[0, 0, 0],
+            baseOrientation=_quat_from_matrix(_R_CELL_G),
+            linkMasses=[m_c] * 6 + [cfg.payload_mass_kg],
+            linkCollisionShapeIndices=[-1] * 6 + [payload_col],
+            linkVisualShapeIndices=[-1] * n,
+            linkPositions=[[0, 0, 0]] * 6 + [[0.0, 0.0, -d]],
+            linkOrientations=[[0, 0, 0, 1]] * n,
+            linkInertialFramePositions=[[0, 0, 0]] * 6 + [com.tolist()],
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n,
+            linkParentIndices=[0, 1, 2, 3, 4, 5, 6],
+            linkJointTypes=[P, P, P, R, R, R, pb.JOINT_FIXED],
+            linkJointAxis=[[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1]],
+            physicsClientId=c,
+        )
+        gid = self._gantry
+        self._payload_link = 6
+        inertia_mm = [v * S * S for v in cfg.payload_inertia_kgm2]
+        for j in range(6):
+            # intermediate links: inertia comparable to the payload's (solver conditioning)
+            pb.changeDynamics(gid, j, localInertiaDiagonal=inertia_mm, linearDamping=0.0,
+                              angularDamping=0.0, jointDamping=0.0, physicsClientId=c)
+        pb.changeDynamics(gid, self._payload_link, localInertiaDiagonal=inertia_mm,
+                          lateralFriction=cfg.friction, linearDamping=0.0, angularDamping=0.0,
+                          contactProcessingThreshold=cfg.contact_processing_threshold_m * S,
+                          physicsClientId=c)
+        for j in range(n):
+            pb.setJointMotorControl2(gid, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
+        pb.enableJointForceTorqueSensor(gid, self._payload_link, True, physicsClientId=c)
+        self._forces = [f * _F for f in cfg.drive_force_limit_n] + [cfg.drive_torque_limit_nm * _T] * 3
+        self._kp = [cfg.drive_position_gain] * 6
+        self._kd = [cfg.drive_velocity_gain] * 6
+        self._joints = list(range(6))
+
+    # ------------------------------------------------------------------ poses
+    def goal_flange_pose_cell(self, tool_index: int) -> np.ndarray:
+        """Mated end-flange pose (pegs fully in, flange face on the tool face) in the cell, m."""
+        return self.T_cell_tool[tool_index] @ T_TOOL_FLANGE_GOAL
+
+    def goal_flange_pose_b(self, tool_index: int) -> np.ndarray:
+        """Mated end-flange pose ``T_base_flange`` of tool ``tool_index`` (m)."""
+        return self.T_base_cell @ self.goal_flange_pose_cell(tool_index)
+
+    def set_tool_pose(self, tool_index: int, T_cell_tool: np.ndarray) -> None:
+        """Move a tool (e.g. randomised rack pose per episode); T in the cell frame, metres."""
+        T = np.asarray(T_cell_tool, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise LimitViolation("T_cell_tool must be a finite 4x4 matrix")
+        for body in self._tool_ids[tool_index]:
+            self._pb.resetBasePositionAndOrientation(
+                body, (T[:3, 3] * S).tolist(), _quat_from_matrix(T[:3, :3]),
+                physicsClientId=self._cid)
+        self.T_cell_tool[tool_index] = T.copy()
+
+    def _q_from_pose_cell(self, T_cell_flange: np.ndarray) -> np.ndarray:
+        p_g = _R_CELL_G.T @ (T_cell_flange[:3, 3] * S)
+        a, b, cc = _euler_xyz(_R_CELL_G.T @ T_cell_flange[:3, :3])
+        return np.array([p_g[0], p_g[1], p_g[2], a, b, cc])
+
+    def _to_cell(self, T: np.ndarray, frame: str) -> np.ndarray:
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise LimitViolation("flange pose must be a finite 4x4 matrix")
+        if frame == "base":
+            return self._T_cell_base @ T
+        if frame == "cell":
+            return T
+        raise ConfigError(f"frame must be 'base' or 'cell', got {frame!r}")
+
+    def reset_flange(self, T_flange: np.ndarray, frame: str = "base") -> None:
+        """Teleport the end flange to a pose (zero velocity) and command it to stay there."""
+        q = self._q_from_pose_cell(self._to_cell(T_flange, frame))
+        pb, c = self._pb, self._cid
+        for j in range(6):
+            pb.resetJointState(self._gantry, j, float(q[j]), 0.0, physicsClientId=c)
+        self._cmd_q[:] = q
+        self._cmd_target[:] = q
+        self._have_cmd = True
+        self._apply_motor(q)
+        self._last_wrench_ft = self.payload_weight_ft()
+
+    def set_flange_command(self, T_flange: np.ndarray, frame: str = "base") -> None:
+        """Commanded end-flange pose (T_base_flange or T_cell_flange, metres) the drive follows."""
+        q = self._q_from_pose_cell(self._to_cell(T_flange, frame))
+        # unwrap the revolute targets next to the current command
+        q[3:] = self._cmd_q[3:] + (q[3:] - self._cmd_q[3:] + np.pi) % (2 * np.pi) - np.pi
+        self._cmd_target[:] = q
+
+    def _apply_motor(self, q: np.ndarray) -> None:
+        self._pb.setJointMotorControlArray(
+            self._gantry, self._joints, self._pb.POSITION_CONTROL, targetPositions=q.tolist(),
+            targetVelocities=[0.0] * 6, forces=self._forces, positionGains=self._kp,
+            velocityGains=self._kd, physicsClientId=self._cid)
+
+    # ------------------------------------------------------------------ stepping
+    def step_physics(self, n_steps: int = 1) -> np.ndarray:
+        """Advance ``n_steps`` physics steps towards the commanded pose (rate limited).
+        Returns the F/T wrench (6,) after the last step: ft_sensor frame, N and N*m."""
+        pb, c = self._pb, self._cid
+        dt = self.cfg.time_step_s
+        dmax = np.array([self.cfg.max_flange_speed_m_s * S * dt] * 3
+                        + [self.cfg.max_flange_rate_rad_s * dt] * 3)
+        for _ in range(n_steps):
+            delta = self._cmd_target - self._cmd_q
+            if np.any(np.abs(delta) > 1e-12):
+                self._cmd_q += np.clip(delta, -dmax, dmax)
+                self._apply_motor(self._cmd_q)
+            pb.stepSimulation(physicsClientId=c)
+            self.sim_time_s += dt
+        self._last_wrench_ft = self._read_wrench()
+        return self._last_wrench_ft.copy()
+
+    def step(self, T_base_flange: np.ndarray, dt_s: float) -> np.ndarray:
+        """Host interface for the metre-scale arm world: command ``T_base_flange`` (4x4, m) and
+        advance ``dt_s`` (rounded to whole physics steps, at least one). Returns the F/T wrench
+        in the ``ft_sensor`` frame [N, N, N, N*m, N*m, N*m] (tool side on sensor)."""
+        if not (dt_s > 0 and math.isfinite(dt_s)):
+            raise LimitViolation(f"dt_s must be > 0, got {dt_s}")
+        self.set_flange_command(T_base_flange, "base")
+        n = max(1, int(round(dt_s / self.cfg.time_step_s)))
+        return self.step_physics(n)
+
+    # ------------------------------------------------------------------ readings
+    def _read_wrench(self) -> np.ndarray:
+        pb = self._pb
+        st = pb.getJointState(self._gantry, self._payload_link, physicsClientId=self._cid)
+        r = st[2]
+        # Bullet reports the reaction on the child (payload) link in the sensor-joint axes, the
+        # torque taken about the payload's centre of mass; the tool side exerts the opposite on
+        # the sensor, and the torque is moved to the sensor origin: tau_o = tau_c + c x f.
+        f = np.array([-r[0] / _F, -r[1] / _F, -r[2] / _F])
+        tau = np.array([-r[3] / _T, -r[4] / _T, -r[5] / _T]) + np.cross(self._com_link_m, f)
+        return np.concatenate([f, tau])
+
+    @property
+    def wrench_ft(self) -> np.ndarray:
+        """Last F/T reading (6,): ft_sensor frame, N and N*m, tool side on sensor."""
+        return self._last_wrench_ft.copy()
+
+    def payload_weight_ft(self) -> np.ndarray:
+        """Expected reading with no contact at rest: the payload's weight in the sensor frame."""
+        R = self.flange_pose_cell()[:3, :3]
+        m = self.cfg.payload_mass_kg
+        f = m * (R.T @ np.array([0.0, 0.0, -_GRAVITY_M_S2]))
+        com = np.asarray(self.cfg.payload_com_flange_m) - np.array([0.0, 0.0, self.ft_in_flange_m])
+        return np.concatenate([f, np.cross(com, f)])
+
+    def joint_positions(self) -> np.ndarray:
+        """Gantry joint positions: x, y, z (m, in the gantry frame) and the xyz angles (rad)."""
+        sts = self._pb.getJointStates(self._gantry, self._joints, physicsClientId=self._cid)
+        q = np.array([s[0] for s in sts])
+        q[:3] /= S
+        return q
+
+    def flange_pose_cell(self) -> np.ndarray:
+        """Actual end-flange pose in the cell frame (4x4, m)."""
+        sts = self._pb.getJointStates(self._gantry, self._joints, physicsClientId=self._cid)
+        q = [s[0] for s in sts]
+        T = np.eye(4)
+        T[:3, :3] = _R_CELL_G @ _rot_xyz(q[3], q[4], q[5])
+        T[:3, 3] = _R_CELL_G @ np.array(q[:3]) / S
+        return T
+
+    def flange_pose_b(self) -> np.ndarray:
+        """Actual end-flange pose ``T_base_flange`` (4x4, m)."""
+        return self.T_base_cell @ self.flange_pose_cell()
+
+    def ft_pose_b(self) -> np.ndarray:
+        """Actual sensor pose ``T_base_ft_sensor`` (4x4, m)."""
+        T = self.flange_pose_b()
+        T[:3, 3] += T[:3, :3] @ np.array([0.0, 0.0, self.ft_in_flange_m])
+        return T
+
+    def peg_tips_cell(self) -> np.ndarray:
+        """Peg tip centres in the cell frame, (n_pegs, 3), m."""
+        T = self.flange_pose_cell()
+        L = self.geometry.peg_length_m
+        local = np.column_stack([self.peg_xy_m, np.full(self.n_pegs, L)])
+        return (T[:3, :3] @ local.T).T + T[:3, 3]
+
+    def peg_depths_m(self, tool_index: int) -> np.ndarray:
+        """Depth of each peg's tip centre below the tool face (m, positive = inside), measured
+        along the tool's z axis; and the radial offset from its hole axis is in :meth:`peg_offsets_m`."""
+        T = self.T_cell_tool[tool_index]
+        tips_t = (T[:3, :3].T @ (self.peg_tips_cell() - T[:3, 3]).T).T
+        return -tips_t[:, 2]
+
+    def peg_offsets_m(self, tool_index: int) -> np.ndarray:
+        """Radial distance of each peg tip centre from its hole's axis (m)."""
+        T = self.T_cell_tool[tool_index]
+        tips_t = (T[:3, :3].T @ (self.peg_tips_cell() - T[:3, 3]).T).T
+        holes = np.asarray(tool_hole_positions_m(self.tool_geometry.peg_positions_m))
+        return np.linalg.norm(tips_t[:, :2] - holes, axis=1)
+
+    def contact_summary(self) -> tuple[float, float, int]:
+        """(sum of contact normal forces on the payload in N, deepest penetration in m (>= 0),
+        number of contact points)."""
+        pts = self._pb.getContactPoints(bodyA=self._gantry, linkIndexA=self._payload_link,
+                                        physicsClientId=self._cid)
+        if not pts:
+            return 0.0, 0.0, 0
+        fn = sum(p[9] for p in pts) / _F
+        pen = max(0.0, -min(p[8] for p in pts)) / S
+        return float(fn), float(pen), len(pts)
+
+    def contact_wrench_ft(self) -> np.ndarray:
+        """Independent check of the sensor: the contact forces on the payload (normal + both
+        friction directions) summed into a wrench at the sensor origin in ft_sensor axes,
+        N and N*m, as the force the environment exerts on the tool (so, at rest,
+        ``wrench_ft ~= payload_weight_ft() + contact_wrench_ft()``)."""
+        pb = self._pb
+        pts = pb.getContactPoints(bodyA=self._gantry, linkIndexA=self._payload_link,
+                                  physicsClientId=self._cid)
+        T = self.flange_pose_cell()
+        R = T[:3, :3]
+        p_ft = T[:3, 3] * S + R @ np.array([0.0, 0.0, self.ft_in_flange_m * S])
+        f = np.zeros(3)
+        tau = np.zeros(3)
+        for p in pts:
+            # normal on B points from B to A: force on A (payload) is +fn * n; PyBullet reports
+            # the friction impulses along its lateral directions as acting on B
+            fv = (p[9] * np.asarray(p[7]) - p[10] * np.asarray(p[11]) - p[12] * np.asarray(p[13]))
+            pos = np.asarray(p[5])
+            f += fv
+            tau += np.cross(pos - p_ft, fv)
+        return np.concatenate([R.T @ f / _F, R.T @ tau / _T])
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client (idempotent)."""
+        if self._cid is not None and self._cid >= 0:
+            try:
+                self._pb.disconnect(physicsClientId=self._cid)
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+            self._cid = -1
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001
+            pass
