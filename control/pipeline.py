@@ -381,7 +381,7 @@ class ControlPipeline:
             ff = True
         # 4. ruckig
         q_prev = self.smoother.position
-        q, dq = self.smoother.update(target, feedforward=ff)
+        q, dq = self.smoother.track(target) if ff else self.smoother.update(target, feedforward=False)
         why = self.safety.joint_command_violation(q, q_prev, dt, workspace=False)
         if why is not None:
             q, dq = self.smoother.stop_update()

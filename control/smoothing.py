@@ -81,6 +81,7 @@ class JointSmoother:
         self._inp = InputParameter(6)
         self._out = OutputParameter(6)
         self._vmax = np.asarray(c.v_max_rad_s, dtype=np.float64)
+        self._amax = np.asarray(c.a_max_rad_s2, dtype=np.float64)
         self._inp.max_velocity = list(c.v_max_rad_s)
         self._inp.max_acceleration = list(c.a_max_rad_s2)
         self._inp.max_jerk = list(c.j_max_rad_s3)
@@ -176,6 +177,55 @@ class JointSmoother:
             self.last_result = res
             return q, dq
         return self._finish(res)
+
+    def track(self, q_target_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One cycle of following a *streamed* target (a new sample every cycle, e.g. the
+        admittance controller's IK solution); returns (q_next, dq_next).
+
+        Ruckig re-planning toward a target that keeps moving lags it by tens of mrad (its
+        plan assumes the target stops), which would add delay inside the force loop. So a
+        stream is followed exactly whenever landing on the new sample needs no more than
+        ``v_max`` and ``a_max`` from the current command; otherwise each joint catches up
+        acceleration-limited (the time-optimal braking speed ``sqrt(2 a |e|)`` plus the
+        stream's own speed), within ``v_max`` and ``a_max``. Jerk is not limited on this
+        path: a force impact is a step in the admittance acceleration. The ruckig state is
+        kept in step, so :meth:`update` and :meth:`stop_update` continue smoothly.
+        """
+        if not self.initialized:
+            raise LimitViolation("JointSmoother.track before reset()")
+        tgt = np.asarray(q_target_rad, dtype=np.float64)
+        if tgt.shape != (6,) or not np.all(np.isfinite(tgt)):
+            self._prev_target = None
+            return self.stop_update()
+        dt = self.cfg.dt_s
+        vmax, amax = self._vmax, self._amax
+        v_land = (tgt - self._q) / dt
+        dv = v_land - self._dq
+        if np.all(np.abs(v_land) <= vmax) and np.all(np.abs(dv) <= amax * dt):
+            v_new = v_land
+            self.last_result = Result.Working
+        else:
+            lim = self.cfg.feedforward_fraction * vmax
+            if self._prev_target is None:
+                v_t = np.zeros(6)
+            else:
+                v_t = np.clip((tgt - self._prev_target) / dt, -lim, lim)
+            e = tgt - self._q
+            v_des = v_t + np.sign(e) * np.minimum(np.abs(e) / dt, np.sqrt(2.0 * amax * np.abs(e)))
+            v_new = np.clip(np.clip(v_des, self._dq - amax * dt, self._dq + amax * dt), -vmax, vmax)
+            self.last_result = Result.Working
+        self._prev_target = tgt.copy()
+        self._ddq[:] = (v_new - self._dq) / dt
+        if v_new is v_land:
+            self._q[:] = tgt
+        else:
+            self._q += 0.5 * (self._dq + v_new) * dt
+        self._dq[:] = v_new
+        inp = self._inp
+        inp.current_position = self._q.tolist()
+        inp.current_velocity = self._dq.tolist()
+        inp.current_acceleration = self._ddq.tolist()
+        return self._q.copy(), self._dq.copy()
 
     def stop_update(self) -> tuple[np.ndarray, np.ndarray]:
         """One cycle of braking to zero joint speed (velocity interface, no synchronisation)."""
