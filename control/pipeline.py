@@ -87,7 +87,7 @@ class PipelineConfig:
     """IK position tolerance (m)."""
     ik_tol_rad: float = 1e-5
     """IK orientation tolerance (rad)."""
-    ik_max_jump_rad: float = 0.2
+    ik_max_jump_rad: float = 0.1
     """An IK solution further than this from the last one (any joint) counts as a failure
     (branch flip near a singularity)."""
 

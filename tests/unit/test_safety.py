@@ -15,7 +15,8 @@ Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
 ZERO_W = np.zeros(6)
 
 
-def _state(q=Q0, dq=np.zeros(6), mode=SafetyMode.NORMAL) -> ArmState:
+def _state(q=Q0, dq=None, mode=SafetyMode.NORMAL) -> ArmState:
+    dq = np.zeros(6) if dq is None else dq
     return ArmState(0.0, np.asarray(q, float), np.asarray(dq, float), Pose.identity(), safety_mode=mode)
 
 

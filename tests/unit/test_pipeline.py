@@ -1,0 +1,204 @@
+"""Control pipeline end to end over the real UR10 kinematics, with a perfectly tracking arm
+(the measured state is the previous command): sign of compliance, jump-free mode switches,
+watchdog braking, protective stops, IK failure, bad commands."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig
+from pdlor.control.safety import SafetyConfig
+from pdlor.drivers.base import ArmState, Wrench
+from pdlor.errors import LifecycleError, LimitViolation
+from pdlor.geometry import Pose
+
+Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+DT = 0.002
+
+
+class Loop:
+    """Drives a pipeline tick by tick; the arm follows the command exactly."""
+
+    def __init__(self, pipe: ControlPipeline, q0: np.ndarray = Q0) -> None:
+        self.pipe = pipe
+        self.q = q0.copy()
+        self.dq = np.zeros(6)
+        self.t = 0.0
+        self.outs = []
+
+    def tick(self, wrench_ft=None):
+        st = ArmState(self.t, self.q.copy(), self.dq.copy(), Pose.identity())
+        w = Wrench(self.t, np.zeros(3), np.zeros(3)) if wrench_ft is None else Wrench.from_array(self.t, wrench_ft)
+        out = self.pipe.tick(st, w, self.t)
+        if out.q_cmd_rad is not None:
+            self.q, self.dq = out.q_cmd_rad, out.dq_cmd_rad_s
+        self.outs.append(out)
+        self.t += DT
+        return out
+
+
+@pytest.fixture
+def pipe(ur10) -> ControlPipeline:
+    return ControlPipeline(PipelineConfig(), ur10)
+
+
+def _ft_reading_for_force_at_flange(ur10, q, f_b):
+    """Raw sensor reading (no payload, no bias) for a force f_b (base axes) acting at the
+    flange origin."""
+    T_ft = ur10.fk(q, "ft_sensor")
+    r_b = ur10.fk(q, "flange")[:3, 3] - T_ft[:3, 3]
+    R = T_ft[:3, :3]
+    return np.concatenate([R.T @ f_b, R.T @ np.cross(r_b, f_b)])
+
+
+def test_admittance_complies_along_the_applied_force(pipe, ur10) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    p0 = ur10.fk(Q0, "flange")[:3, 3]
+    f_b = np.array([8.0, -5.0, 12.0])
+    for _ in range(1500):
+        out = loop.tick(_ft_reading_for_force_at_flange(ur10, loop.q, f_b))
+        assert out.status == "ok" and out.ik_ok
+    K = pipe.admittance.stiffness[:3]
+    assert np.allclose(out.wrench_ctrl[:3], f_b, atol=1e-6)
+    assert np.allclose(out.wrench_ctrl[3:], 0.0, atol=1e-6)
+    assert np.allclose(ur10.fk(loop.q, "flange")[:3, 3] - p0, f_b / K, atol=2e-5)
+
+
+def _assert_continuous(outs, v_max, a_max) -> None:
+    q = np.array([o.q_cmd_rad for o in outs])
+    dq = np.array([o.dq_cmd_rad_s for o in outs])
+    assert np.all(np.abs(np.diff(q, axis=0)) <= v_max * DT * (1 + 1e-9) + 1e-12)
+    assert np.all(np.abs(np.diff(dq, axis=0)) <= a_max * DT * (1 + 1e-9) + 1e-12)
+
+
+def test_mode_switches_do_not_jump(pipe) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.set_joint_target(Q0 + np.array([0.3, -0.2, 0.2, 0.1, 0.3, -0.3]), now_s=0.0)
+    for _ in range(150):  # mid-motion
+        pipe.feed_watchdog(loop.t)
+        loop.tick()
+    assert np.abs(loop.dq).max() > 0.1
+    for mode in (ControlMode.ADMITTANCE, ControlMode.PD_FORCE, ControlMode.ADMITTANCE, ControlMode.POSITION):
+        T_before = pipe._commanded_pose()
+        pipe.select(mode)
+        assert np.allclose(pipe.controller.reference, T_before) or mode is ControlMode.POSITION
+        for _ in range(100):
+            pipe.feed_watchdog(loop.t)
+            out = loop.tick()
+            assert out.mode is mode and out.status == "ok", out.status
+    cfg = pipe.cfg.smoother
+    _assert_continuous(loop.outs, np.asarray(cfg.v_max_rad_s), np.asarray(cfg.a_max_rad_s2))
+
+
+def test_watchdog_brakes_to_zero_speed_within_150_ms_of_last_command(pipe, ur10) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    pipe.set_pose_offset(np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), now_s=loop.t)  # reference moves at 5 cm/s
+    for _ in range(200):
+        pipe.feed_watchdog(loop.t)
+        t_last = loop.t
+        loop.tick()
+    v_tcp = ur10.jacobian(loop.q, "flange")[:3] @ loop.dq
+    assert np.linalg.norm(v_tcp) > 0.03  # really moving when the client goes quiet
+    stop_t = None
+    while loop.t < t_last + 0.3:
+        out = loop.tick()
+        if out.verdict.decelerate:
+            assert out.status.startswith("stopping") and out.T_cmd_b is None
+        if stop_t is None and out.verdict.decelerate and np.abs(out.dq_cmd_rad_s).max() < 1e-9:
+            stop_t = loop.t - DT
+    assert stop_t is not None and stop_t - t_last <= 0.150 + 1e-9
+    assert not pipe.safety.latched
+    # a fresh command resumes without a jump (the goal is kept)
+    q_stop = loop.q.copy()
+    pipe.feed_watchdog(loop.t)
+    out = loop.tick()
+    assert out.status == "ok"
+    assert np.abs(out.q_cmd_rad - q_stop).max() < 1e-4
+
+
+def test_force_over_limit_latches_stop_and_never_outputs_controller(pipe, ur10) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    push = _ft_reading_for_force_at_flange(ur10, Q0, np.array([0.0, 0.0, 150.0]))
+    out = loop.tick(push)
+    assert out.verdict.protective_stop and not out.verdict.ok and out.T_cmd_b is None
+    q_hold = loop.q.copy()
+    for _ in range(20):
+        out = loop.tick(push)
+        assert out.status.startswith("stopping: force")
+    assert np.allclose(loop.q, q_hold, atol=1e-9)  # it was standing: it stays
+    assert pipe.reset_safety() is False  # still pushing
+    loop.tick()  # force gone, still latched
+    assert pipe.safety.latched
+    assert pipe.reset_safety() is True
+    out = loop.tick()
+    assert out.status == "ok" and np.allclose(out.q_cmd_rad, q_hold, atol=1e-9)
+
+
+def test_ik_failure_holds_last_good_target(ur10) -> None:
+    cfg = PipelineConfig(safety=SafetyConfig(workspace_min_b_m=(-3, -3, -3), workspace_max_b_m=(3, 3, 3)),
+                         reference_speed_m_s=1.0)
+    pipe = ControlPipeline(dataclasses.replace(cfg, admittance=dataclasses.replace(cfg.admittance, max_offset_m=2.0)),
+                           ur10)
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    T = pipe.controller.reference
+    T[:3, 3] = [2.5, 0.0, 0.5]  # far out of reach
+    pipe.set_target_pose(T)
+    failed_at = None
+    for k in range(3000):
+        out = loop.tick()
+        if not out.ik_ok:
+            failed_at = k
+            break
+    assert failed_at is not None and out.status.startswith("ik_failed")
+    for _ in range(1500):  # on every failing tick the joint target is held
+        q_before = pipe._q_ik.copy()
+        out = loop.tick()
+        if not out.ik_ok:
+            assert np.array_equal(pipe._q_ik, q_before)
+    q_held = pipe._q_ik.copy()
+    assert not out.ik_ok
+    assert np.allclose(out.q_cmd_rad, q_held, atol=1e-6) and np.abs(out.dq_cmd_rad_s).max() < 1e-6
+    assert np.all(np.isfinite(out.q_cmd_rad))
+
+
+def test_bad_commands_raise_and_are_not_applied(pipe) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    with pytest.raises(LifecycleError):
+        pipe.set_target_pose(np.eye(4))
+    with pytest.raises(LimitViolation):
+        pipe.set_joint_target([np.nan] * 6)
+    pipe.select(ControlMode.ADMITTANCE)
+    k = pipe.admittance.stiffness
+    for bad in ([np.nan] * 6, [0.5] * 5, [1.2] + [0.5] * 5):
+        with pytest.raises(LimitViolation):
+            pipe.set_stiffness_action(bad)
+    assert np.array_equal(pipe.admittance.stiffness, k)
+    with pytest.raises(LifecycleError):
+        pipe.set_joint_target(Q0)
+    with pytest.raises(LimitViolation):
+        pipe.set_pose_offset([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])  # outside the workspace box
+    pipe.set_stiffness_action([1.0] * 6)
+    assert np.allclose(loop.tick().stiffness, pipe.cfg.admittance.k_max)
+
+
+def test_nan_state_or_wrench_never_crashes(pipe) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    out = loop.tick(np.array([np.nan, 0, 0, 0, 0, 0]))
+    assert out.verdict.protective_stop and out.q_cmd_rad is not None
+    st = ArmState(0.0, np.full(6, np.nan), np.zeros(6), Pose.identity())
+    out = pipe.tick(st, Wrench(0.0, np.zeros(3), np.zeros(3)), 1.0)
+    assert out.verdict.protective_stop and np.all(np.isfinite(out.q_cmd_rad))
