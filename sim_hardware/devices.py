@@ -1,0 +1,589 @@
+"""Simulated devices over one :class:`~pdlor.sim_hardware.world.SimWorld`.
+
+:class:`SimArm`, :class:`SimForceTorque` and :class:`SimCamera` implement the interfaces of
+:mod:`pdlor.drivers.base` (lifecycle, SI units, frames named). Timestamps are simulated time
+(``world.clock``). Commands never advance time: they set what the arm does during the following
+``world.step`` calls, like a real controller that executes motions on its own clock.
+
+Every public method takes ``world.lock``, so an RTDE server thread may call them while another
+thread steps the world.
+
+Arm motion model (one active "motion generator" at a time, evaluated once per physics step):
+
+* ``servo_joint(q)``: the drive target jumps to ``q`` (rate-limited to the joint speed limits)
+  with a velocity feed-forward estimated from consecutive servo targets (like UR ``servoj``);
+* ``speed_joint(dq, a)``: the commanded velocity ramps to ``dq`` at ``a`` (leading joint), the
+  target integrates it;
+* ``move_joint(q, v, a)``: synchronised trapezoidal profile (the leading joint reaches ``v``/``a``);
+* ``move_pose(pose, v, a)``: straight line of the pose's frame in Cartesian space (trapezoidal
+  in path length, slerp of orientation), IK waypoints computed up front (unreachable -> error);
+* ``stop(a)``: ramps the commanded velocity down to zero and holds;
+* ``protective_stop(reason)``: a stop at ``protective_stop_decel_rad_s2``; safety mode
+  PROTECTIVE_STOP; motion commands raise :class:`~pdlor.errors.SafetyStop` until
+  :meth:`SimArm.reset_protective_stop`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from pdlor.drivers.base import (
+    Arm,
+    ArmLimits,
+    ArmState,
+    CameraIntrinsics,
+    ForceTorqueSensor,
+    Lifecycle,
+    RgbdCamera,
+    RgbdFrame,
+    RobotMode,
+    SafetyMode,
+    Wrench,
+    check_positive,
+    check_vector,
+)
+from pdlor.errors import LimitViolation, SafetyStop
+from pdlor.geometry import Pose, matrix_to_quat, quat_to_matrix, rotation_angle_rad
+
+if TYPE_CHECKING:
+    from pdlor.sim_hardware.world import LabelledBox, SimWorld
+
+_SETTLED_DQ_RAD_S = 2e-3
+"""Joint speed below which the arm counts as at rest (motion_done)."""
+_SERVO_FF_TIMEOUT_S = 0.05
+"""Servo velocity feed-forward is dropped if no new target comes within this time."""
+
+
+# ----------------------------------------------------------------------------- profiles
+
+
+def trapezoid_duration(distance: float, v_max: float, a_max: float) -> tuple[float, float, float]:
+    """(total time, accel time, peak speed) of a rest-to-rest trapezoid over ``distance`` >= 0."""
+    if distance <= 0.0:
+        return 0.0, 0.0, 0.0
+    if distance >= v_max * v_max / a_max:
+        ta = v_max / a_max
+        return distance / v_max + ta, ta, v_max
+    ta = math.sqrt(distance / a_max)
+    return 2.0 * ta, ta, a_max * ta
+
+
+def trapezoid_sample(t: float, T: float, ta: float, vp: float, distance: float) -> tuple[float, float]:
+    """(s, ds/dt) at time ``t`` of the trapezoid from :func:`trapezoid_duration`."""
+    if T <= 0.0 or t >= T:
+        return distance, 0.0
+    if t <= 0.0:
+        return 0.0, 0.0
+    a = vp / ta
+    if t < ta:
+        return 0.5 * a * t * t, a * t
+    if t <= T - ta:
+        return 0.5 * a * ta * ta + vp * (t - ta), vp
+    r = T - t
+    return distance - 0.5 * a * r * r, a * r
+
+
+class _Hold:
+    kind = "hold"
+
+    def __init__(self, q: np.ndarray) -> None:
+        self.q = q.copy()
+        self.finished = True
+
+    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.q, np.zeros(6)
+
+
+class _Servo:
+    """Servo target tracking (UR ``servoj``-like). The drive set-point follows the latest target
+    with the target's own velocity (estimated from consecutive commands) plus a braking-distance
+    limited correction, under the joint speed limits and an acceleration limit, so a jump in the
+    target never asks the joint motors for more than they can do."""
+
+    kind = "servo"
+    finished = True
+
+    def __init__(self, q_now: np.ndarray, v_now: np.ndarray, dq_max: np.ndarray, accel: float,
+                 blend_s: float) -> None:
+        self.q_drive = q_now.copy()
+        self.v_drive = v_now.copy()
+        self.q_target = q_now.copy()
+        self.v_ff = np.zeros(6)
+        self.t_cmd = -math.inf
+        self.ff_timeout = _SERVO_FF_TIMEOUT_S
+        self.period = 0.0
+        self.dq_max = dq_max
+        self.accel = accel
+        self.blend_s = blend_s
+
+    def command(self, q: np.ndarray, t: float) -> None:
+        gap = t - self.t_cmd
+        if 0.0 < gap <= _SERVO_FF_TIMEOUT_S:
+            v = (q - self.q_target) / gap
+            # A target that jumps faster than the joints can move is a step, not a trajectory.
+            self.v_ff = v if np.all(np.abs(v) <= self.dq_max) else np.zeros(6)
+            self.ff_timeout = min(_SERVO_FF_TIMEOUT_S, 1.5 * gap)
+            self.period = gap
+        elif gap > 0.0:
+            self.v_ff = np.zeros(6)
+            self.period = 0.0
+        self.q_target = q.copy()
+        self.t_cmd = t
+
+    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if t - self.t_cmd > self.ff_timeout:
+            self.v_ff = np.zeros(6)
+        # Like UR servoj(q, t=period): the set-point moves from the previous target to the new
+        # one over one command period, reaching ``q`` when the next command is due.
+        target = self.q_target + self.v_ff * min(0.0, t - self.t_cmd - self.period)
+        e = target - (self.q_drive + self.v_ff * dt)  # gap left after the feed-forward step
+        ae = np.abs(e)
+        corr = np.sign(e) * np.minimum(ae / self.blend_s, np.sqrt(2.0 * self.accel * ae))
+        v_des = np.clip(self.v_ff + corr, -self.dq_max, self.dq_max)
+        dv = np.clip(v_des - self.v_drive, -self.accel * dt, self.accel * dt)
+        self.v_drive = self.v_drive + dv
+        step = self.v_drive * dt
+        # Never step past the target because of the discretisation.
+        over = (np.abs(step) > ae) & (np.sign(step) == np.sign(e)) & (self.v_ff == 0.0)
+        if np.any(over):
+            step = np.where(over, e, step)
+            self.v_drive = np.where(over, 0.0, self.v_drive)
+        self.q_drive = self.q_drive + step
+        return self.q_drive, self.v_drive
+
+
+class _Speed:
+    """Commanded velocity ramps to ``v_target`` (synchronised, leading joint at ``accel``)."""
+
+    kind = "speed"
+
+    def __init__(self, q_now: np.ndarray, v_now: np.ndarray, v_target: np.ndarray, accel: float,
+                 stopping: bool = False) -> None:
+        self.q = q_now.copy()
+        self.v = v_now.copy()
+        self.v_target = v_target.copy()
+        self.accel = accel
+        self.stopping = stopping
+
+    @property
+    def finished(self) -> bool:
+        return self.stopping and not np.any(self.v)
+
+    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        dv = self.v_target - self.v
+        m = float(np.max(np.abs(dv)))
+        lim = self.accel * dt
+        if m <= lim:
+            self.v = self.v_target.copy()
+        else:
+            self.v = self.v + dv * (lim / m)
+        self.q = self.q + self.v * dt
+        return self.q, self.v
+
+
+class _JointPath:
+    """Time-parametrised joint path: a synchronised trapezoid between two configurations, or a
+    piecewise-linear interpolation of waypoints under a trapezoidal path parameter."""
+
+    kind = "move"
+
+    def __init__(self, t0: float, waypoints: np.ndarray, T: float, ta: float, vp: float, length: float) -> None:
+        self.t0 = t0
+        self.w = waypoints  # (N, 6), N >= 2, equally spaced in path parameter
+        self.T, self.ta, self.vp, self.length = T, ta, vp, length
+        self.finished = False
+        self.q_end = waypoints[-1].copy()
+
+    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        s, ds = trapezoid_sample(t - self.t0, self.T, self.ta, self.vp, self.length)
+        if t - self.t0 >= self.T:
+            self.finished = True
+            return self.q_end, np.zeros(6)
+        n = len(self.w) - 1
+        x = 0.0 if self.length <= 0.0 else s / self.length * n
+        i = min(int(x), n - 1)
+        f = x - i
+        seg = self.w[i + 1] - self.w[i]
+        q = self.w[i] + f * seg
+        dq = seg * (ds / self.length * n) if self.length > 0.0 else np.zeros(6)
+        return q, dq
+
+
+# ----------------------------------------------------------------------------- arm
+
+
+class SimArm(Arm):
+    """The UR10 in the simulated world. ``tcp_pose_b`` is ``T_base_tool0`` from the kinematics."""
+
+    def __init__(self, world: SimWorld, name: str = "sim_arm") -> None:
+        super().__init__(name)
+        self.world = world
+        kin = world.kinematics
+        self.limits = ArmLimits(q_min_rad=tuple(kin.q_min_rad), q_max_rad=tuple(kin.q_max_rad),
+                                dq_max_rad_s=tuple(kin.dq_max_rad_s))
+        self._q_min = np.asarray(kin.q_min_rad, dtype=np.float64)
+        self._q_max = np.asarray(kin.q_max_rad, dtype=np.float64)
+        self._dq_max = np.asarray(kin.dq_max_rad_s, dtype=np.float64)
+        q, _ = world.joint_state()
+        self._gen: _Hold | _Servo | _Speed | _JointPath = _Hold(q)
+        self._v_cmd = np.zeros(6)
+        self._q_cmd = q.copy()
+        self._safety = SafetyMode.NORMAL
+        self.protective_stop_reason = ""
+
+    # -------------------------------------------------------------- lifecycle hooks
+
+    def _on_activate(self) -> None:
+        with self.world.lock:
+            self._hold_here()
+
+    def _on_deactivate(self) -> None:
+        with self.world.lock:
+            self._hold_here()
+
+    def _on_shutdown(self) -> None:
+        if not self.world.closed:
+            with self.world.lock:
+                self._hold_here()
+
+    def _hold_here(self) -> None:
+        q, _ = self.world.joint_state()
+        self._gen = _Hold(q)
+        self._v_cmd = np.zeros(6)
+
+    def _on_world_reset(self, q: np.ndarray) -> None:
+        self._gen = _Hold(q)
+        self._v_cmd = np.zeros(6)
+        self._q_cmd = q.copy()
+        self._safety = SafetyMode.NORMAL
+        self.protective_stop_reason = ""
+
+    # -------------------------------------------------------------- called by the world
+
+    def _pre_step(self, t_s: float, dt_s: float) -> None:
+        """Evaluate the motion generator for time ``t_s`` and set the joint drives."""
+        gen = self._gen
+        if gen.kind == "hold" and self._q_cmd is gen.q:  # type: ignore[union-attr]
+            return  # drive already holding this target
+        q, dq = gen.sample(t_s, dt_s)
+        if np.any(q < self._q_min) or np.any(q > self._q_max):
+            # Only speed_joint can run into a limit (other targets are checked up front).
+            q = np.clip(q, self._q_min, self._q_max)
+            self._enter_protective_stop("joint position limit reached", q)
+            return
+        self._v_cmd = dq
+        if isinstance(gen, _Speed) and gen.finished:
+            self._gen = _Hold(q)
+            self._q_cmd = self._gen.q
+            self.world._apply_drive(self._q_cmd, np.zeros(6))
+            return
+        if isinstance(gen, _Hold):
+            self._q_cmd = gen.q
+        else:
+            self._q_cmd = q
+        self.world._apply_drive(q, dq)
+
+    # -------------------------------------------------------------- state
+
+    @property
+    def safety_mode(self) -> SafetyMode:
+        return self._safety
+
+    @property
+    def robot_mode(self) -> RobotMode:
+        lc = self.lifecycle
+        if lc is Lifecycle.ACTIVE:
+            return RobotMode.RUNNING
+        if lc is Lifecycle.INACTIVE:
+            return RobotMode.IDLE
+        return RobotMode.POWER_OFF
+
+    @property
+    def motion_done(self) -> bool:
+        """True when no move/stop profile is running and the joints are at rest."""
+        with self.world.lock:
+            if not self._gen.finished:
+                return False
+            if isinstance(self._gen, _Speed) and np.any(self._gen.v):
+                return False
+            _, dq = self.world.joint_state()
+            return bool(np.max(np.abs(dq)) < _SETTLED_DQ_RAD_S)
+
+    @property
+    def is_moving(self) -> bool:
+        """Opposite of :attr:`motion_done`."""
+        return not self.motion_done
+
+    @property
+    def mode(self) -> str:
+        """Active motion generator: ``hold``, ``servo``, ``speed`` or ``move``."""
+        return self._gen.kind
+
+    @property
+    def target_q_rad(self) -> np.ndarray:
+        """Joint target the drives are tracking now (UR ``target_q``)."""
+        return np.asarray(self._q_cmd, dtype=np.float64).copy()
+
+    @property
+    def target_dq_rad_s(self) -> np.ndarray:
+        """Commanded joint velocity now (UR ``target_qd``)."""
+        return np.asarray(self._v_cmd, dtype=np.float64).copy()
+
+    def read(self) -> ArmState:
+        with self.world.lock:
+            self._require_readable()
+            q, dq = self.world.joint_state()
+            T = self.world.kinematics.fk(q, "tool0")
+            return ArmState(self.world.clock.now_s(), q, dq, Pose.from_matrix(T, "base", "tool0"),
+                            self.robot_mode, self._safety)
+
+    # -------------------------------------------------------------- commands
+
+    def _require_motion(self, op: str) -> None:
+        self._require_active(op)
+        if self._safety is not SafetyMode.NORMAL:
+            raise SafetyStop(f"{self.name}: {op} refused: {self._safety.name} ({self.protective_stop_reason})")
+
+    def _check_q(self, name: str, q: object) -> np.ndarray:
+        a = check_vector(name, q)
+        if np.any(a < self._q_min) or np.any(a > self._q_max):
+            bad = np.nonzero((a < self._q_min) | (a > self._q_max))[0].tolist()
+            raise LimitViolation(f"{self.name}: {name} outside the joint limits at joints {bad}: {a}")
+        return a
+
+    def servo_joint(self, q_rad: np.ndarray) -> None:
+        with self.world.lock:
+            self._require_motion("servo_joint")
+            q = self._check_q("q_rad", q_rad)
+            if not isinstance(self._gen, _Servo):
+                cfg = self.world.config
+                self._gen = _Servo(np.asarray(self._q_cmd, dtype=np.float64), self._v_cmd, self._dq_max,
+                                   cfg.servo_accel_limit_rad_s2, cfg.servo_blend_s)
+            self._gen.command(q, self.world.clock.now_s())
+
+    def speed_joint(self, dq_rad_s: np.ndarray, accel_rad_s2: float = 1.4) -> None:
+        with self.world.lock:
+            self._require_motion("speed_joint")
+            v = check_vector("dq_rad_s", dq_rad_s)
+            a = check_positive("accel_rad_s2", accel_rad_s2)
+            if np.any(np.abs(v) > self._dq_max):
+                raise LimitViolation(f"{self.name}: dq_rad_s exceeds the joint speed limits {self._dq_max}: {v}")
+            self._gen = _Speed(np.asarray(self._q_cmd, dtype=np.float64), self._v_cmd, v, a)
+
+    def move_joint(self, q_rad: np.ndarray, speed_rad_s: float = 1.05, accel_rad_s2: float = 1.4) -> None:
+        with self.world.lock:
+            self._require_motion("move_joint")
+            q1 = self._check_q("q_rad", q_rad)
+            v = check_positive("speed_rad_s", speed_rad_s)
+            a = check_positive("accel_rad_s2", accel_rad_s2)
+            q0, _ = self.world.joint_state()
+            d = q1 - q0
+            D = float(np.max(np.abs(d)))
+            if D > 0.0:
+                peak = v * np.abs(d) / D
+                if np.any(peak > self._dq_max + 1e-12):
+                    raise LimitViolation(f"{self.name}: speed_rad_s={v} exceeds a joint speed limit {self._dq_max}")
+            T, ta, vp = trapezoid_duration(D, v, a)
+            self._gen = _JointPath(self.world.clock.now_s(), np.stack([q0, q1]), T, ta, vp, D)
+
+    def move_pose(self, pose_b: Pose, speed_m_s: float = 0.25, accel_m_s2: float = 1.2) -> None:
+        """Straight-line move of frame ``pose_b.child`` (``tool0`` or any kinematics frame such as
+        ``flange``/``peg0``) to ``pose_b`` (in ``base``). IK waypoints every
+        ``move_pose_waypoint_dt_s`` are solved before anything moves: an unreachable pose or path
+        raises LimitViolation and the arm keeps doing what it did."""
+        with self.world.lock:
+            self._require_motion("move_pose")
+            if not isinstance(pose_b, Pose):
+                raise LimitViolation(f"{self.name}: move_pose needs a Pose, got {type(pose_b).__name__}")
+            if pose_b.frame != "base":
+                raise LimitViolation(f"{self.name}: move_pose target must be in 'base', got {pose_b.frame!r}")
+            kin = self.world.kinematics
+            frame = pose_b.child
+            if frame not in kin.frame_names or frame in ("base", "camera_color_optical"):
+                raise LimitViolation(f"{self.name}: cannot move frame {frame!r}")
+            v = check_positive("speed_m_s", speed_m_s)
+            a = check_positive("accel_m_s2", accel_m_s2)
+            cfg = self.world.config
+            q0, _ = self.world.joint_state()
+            T0 = kin.fk(q0, frame)
+            T1 = pose_b.matrix()
+            L = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+            th = rotation_angle_rad(T0[:3, :3], T1[:3, :3])
+            Tl, _, _ = trapezoid_duration(L, v, a)
+            Tr, _, _ = trapezoid_duration(th, cfg.move_pose_rot_speed_rad_s, cfg.move_pose_rot_accel_rad_s2)
+            # One normalised path parameter s in [0, 1]; scale the trapezoid so both fit.
+            T = max(Tl, Tr)
+            if T <= 0.0:
+                self._gen = _Hold(q0)
+                return
+            # Trapezoid on s with the same shape as the slower of the two.
+            if Tl >= Tr:
+                _, ta, _ = trapezoid_duration(L, v, a)
+            else:
+                _, ta, _ = trapezoid_duration(th, cfg.move_pose_rot_speed_rad_s, cfg.move_pose_rot_accel_rad_s2)
+            n = max(2, int(math.ceil(T / cfg.move_pose_waypoint_dt_s)))
+            q0_r, q1_r = matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3])
+            wps = [q0]
+            qk = q0
+            for k in range(1, n + 1):
+                s = k / n
+                Tk = np.eye(4)
+                Tk[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
+                Tk[:3, :3] = quat_to_matrix(_slerp(q0_r, q1_r, s))
+                r = kin.ik(Tk, qk, frame, tol_m=1e-7, tol_rad=1e-6)
+                if not r.success:
+                    raise LimitViolation(f"{self.name}: move_pose unreachable at {100 * s:.0f}% of the path "
+                                         f"({r.message}; position error {r.position_error_m:.2e} m)")
+                if float(np.max(np.abs(r.q_rad - qk))) > 0.25:
+                    raise LimitViolation(f"{self.name}: move_pose path passes a singularity or a joint flip "
+                                         f"at {100 * s:.0f}% of the path")
+                wps.append(r.q_rad)
+                qk = r.q_rad
+            W = np.stack(wps)
+            # Joint speed check at the trapezoid's peak path speed; stretch time if needed.
+            vp_s = 1.0 / (T - ta)  # peak ds/dt of a unit-length trapezoid with accel time ta
+            joint_peak = np.max(np.abs(np.diff(W, axis=0)), axis=0) * n * vp_s
+            stretch = float(np.max(joint_peak / self._dq_max))
+            if stretch > 1.0:
+                T *= stretch
+                ta *= stretch
+                vp_s = 1.0 / (T - ta)
+            self._gen = _JointPath(self.world.clock.now_s(), W, T, ta, vp_s, 1.0)
+
+    def stop(self, decel_rad_s2: float = 2.0) -> None:
+        with self.world.lock:
+            self._require_active("stop")
+            a = check_positive("decel_rad_s2", decel_rad_s2)
+            self._start_stop(a)
+
+    def _start_stop(self, decel: float) -> None:
+        if isinstance(self._gen, _Hold):
+            return
+        self._gen = _Speed(np.asarray(self._q_cmd, dtype=np.float64), self._v_cmd, np.zeros(6), decel, stopping=True)
+
+    # -------------------------------------------------------------- safety
+
+    def protective_stop(self, reason: str = "protective stop") -> None:
+        """Stop (at ``protective_stop_decel_rad_s2``) and refuse motion until reset. Works in any
+        lifecycle state where the world is open."""
+        with self.world.lock:
+            self._enter_protective_stop(reason, None)
+
+    def _enter_protective_stop(self, reason: str, q_hold: np.ndarray | None) -> None:
+        self._safety = SafetyMode.PROTECTIVE_STOP
+        self.protective_stop_reason = reason
+        if q_hold is not None:
+            self._gen = _Hold(q_hold)
+            self._q_cmd = self._gen.q
+            self._v_cmd = np.zeros(6)
+            self.world._apply_drive(self._q_cmd, np.zeros(6))
+        else:
+            self._start_stop(self.world.config.protective_stop_decel_rad_s2)
+
+    def reset_protective_stop(self) -> None:
+        """Unlock after a protective stop (UR: 'unlock protective stop'); the arm holds where it is."""
+        with self.world.lock:
+            if self._safety is SafetyMode.PROTECTIVE_STOP:
+                self._safety = SafetyMode.NORMAL
+                self.protective_stop_reason = ""
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    d = float(np.dot(q0, q1))
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = math.acos(min(1.0, d))
+    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
+
+
+# ----------------------------------------------------------------------------- F/T sensor
+
+
+class SimForceTorque(ForceTorqueSensor):
+    """F/T sensor between tool0 and the end flange, ``ft_sensor`` frame: the wrench the tool
+    (flange, pegs and whatever touches them) exerts on the sensor, bias removed."""
+
+    def __init__(self, world: SimWorld, name: str = "sim_ft") -> None:
+        super().__init__(name)
+        self.world = world
+        self._bias = np.zeros(6)
+
+    def raw(self) -> np.ndarray:
+        """Reading without bias removal (with noise): ``[fx, fy, fz, tx, ty, tz]``."""
+        with self.world.lock:
+            self._require_readable()
+            w = self.world.ft_raw_ft()
+            cfg = self.world.config
+            if cfg.ft_noise_force_std_n > 0.0:
+                w[:3] += self.world.rng.normal(0.0, cfg.ft_noise_force_std_n, 3)
+            if cfg.ft_noise_torque_std_nm > 0.0:
+                w[3:] += self.world.rng.normal(0.0, cfg.ft_noise_torque_std_nm, 3)
+            return w
+
+    def read(self) -> Wrench:
+        with self.world.lock:
+            w = self.raw() - self._bias
+            return Wrench.from_array(self.world.clock.now_s(), w, "ft_sensor")
+
+    def zero(self) -> None:
+        with self.world.lock:
+            self._require_readable()
+            self._bias = self.world.ft_raw_ft()
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self._bias.copy()
+
+
+# ----------------------------------------------------------------------------- camera
+
+
+class SimCamera(RgbdCamera):
+    """The D435i-like camera fixed to the base: renders on :meth:`read` (slow: 8-50 fps)."""
+
+    def __init__(self, world: SimWorld, name: str = "sim_camera", width: int | None = None,
+                 height: int | None = None) -> None:
+        super().__init__(name)
+        self.world = world
+        self._K = world.camera_intrinsics(width, height)
+        self._seq = 0
+        self.last_segmentation: np.ndarray | None = None
+        """Segmentation of the latest frame when read with ``labels=True``."""
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._K
+
+    def read(self) -> RgbdFrame:
+        return self._read(False)[0]
+
+    def read_labelled(self) -> tuple[RgbdFrame, list[LabelledBox]]:
+        """A frame plus the ground-truth 2-D boxes of every visible flange/peg/hole/rack."""
+        frame, seg = self._read(True)
+        assert seg is not None
+        return frame, self.world.boxes_from_segmentation(seg)
+
+    def _read(self, labels: bool) -> tuple[RgbdFrame, np.ndarray | None]:
+        w = self.world
+        with w.lock:
+            self._require_readable()
+            stamp = w.clock.now_s()
+            rgb, z, seg = w.render(self._K.width, self._K.height, segmentation=labels)
+            self._seq += 1
+            seq = self._seq
+        cfg = w.config
+        invalid = (z < cfg.depth_min_m) | (z > cfg.depth_max_m)
+        if cfg.depth_noise_z2_1_m > 0.0:
+            z = z + (cfg.depth_noise_z2_1_m * z * z * w.rng.standard_normal(z.shape)).astype(np.float32)
+        if cfg.depth_unit_m > 0.0:
+            z = (np.round(z / cfg.depth_unit_m) * cfg.depth_unit_m).astype(np.float32)
+        if cfg.depth_hole_fraction > 0.0:
+            invalid |= w.rng.random(z.shape) < cfg.depth_hole_fraction
+        z = np.where(invalid, np.float32(0.0), z).astype(np.float32)
+        self.last_segmentation = seg
+        return RgbdFrame(stamp, seq, rgb, z, self._K, "camera_color_optical", 0), seg

@@ -1,0 +1,788 @@
+"""One headless PyBullet world of the robot cell: UR10 + F/T sensor + peg flange, tool rack, camera.
+
+Frames and scale
+----------------
+Metres, seconds, newtons. The PyBullet world frame *is* the URDF ``world`` frame, which equals
+the URDF ``base_link``. The UR controller ``base`` frame (what :mod:`pdlor.kinematics` and the
+robot report) is ``base_link`` rotated 180 degrees about z: ``T_world_base = Rz(pi)``. Every pose
+this module returns is in ``base`` (``T_base_<child>``); arm poses go through
+:meth:`pdlor.kinematics.UR10Kinematics.fk` so that the simulated and the real robot report
+identical numbers for identical joint angles.
+
+What is in the world
+--------------------
+* the UR10 (``example-robot-data`` URDF), joints driven in ``POSITION_CONTROL`` with UR-like
+  force limits; behind ``tool0`` a generated chain: the F/T sensor joint (fixed, with
+  ``enableJointForceTorqueSensor``) at ``ToolGeometry.ft_offset_m``, the end flange (its face at
+  ``flange_offset_m``) and the pegs (12.86 mm x 14.40 mm, paper Table 2);
+* a floor/platform at ``z = floor_height_m`` (base frame), a tool rack on it, and tool flanges
+  with blind holes (13.00 mm x 18.60 mm) that match the peg pattern. Collision of the tool
+  flanges is coarse (a solid cylinder): millimetre contact is the job of a separate contact
+  model (:meth:`SimWorld.set_contact_model`), which then also disables the coarse
+  tool-vs-rack collisions so the two do not fight;
+* a camera fixed to the base at ``UR10Kinematics.T_base_camera`` (``camera_color_optical``:
+  x right, y down, z forward), rendered on request with ``ER_TINY_RENDERER``.
+
+Colours are distinct per class (``CLASS_COLOURS_RGBA``) and every rendered pixel can be traced to
+its class and instance through the segmentation mask (:meth:`SimWorld.boxes_from_segmentation`),
+so the renders double as a labelled detector data set.
+
+Time
+----
+``world.step(n)`` advances ``n`` physics steps of ``physics_dt_s`` (1 ms) and the world's
+:class:`~pdlor.clock.SteppedClock`. Nothing else advances time. Hold ``world.lock`` when touching
+the world from another thread (the devices do so themselves).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+import pybullet as pb
+from pdlor.clock import SteppedClock
+from pdlor.errors import ConfigError, LimitViolation, NotConnectedError
+from pdlor.geometry import matrix_to_quat, quat_to_matrix
+from pdlor.kinematics import JOINT_NAMES, ToolGeometry, UR10Kinematics, resolved_urdf_path
+
+if TYPE_CHECKING:
+    from pdlor.drivers.base import DeviceSet
+    from pdlor.sim_hardware.devices import SimArm, SimCamera, SimForceTorque
+
+GRAVITY_M_S2 = 9.80665
+
+#: Colour per semantic class (RGBA, 0..1). Kept far apart in hue so a detector (and a human) can
+#: tell them apart in the renders.
+CLASS_COLOURS_RGBA: dict[str, tuple[float, float, float, float]] = {
+    "flange": (0.95, 0.55, 0.10, 1.0),  # orange: tool flanges and the arm's end flange
+    "peg": (0.80, 0.82, 0.88, 1.0),  # bright steel
+    "hole": (0.04, 0.04, 0.05, 1.0),  # near black
+    "rack": (0.15, 0.35, 0.75, 1.0),  # blue
+    "sensor": (0.25, 0.25, 0.28, 1.0),  # dark grey (not a detector class)
+    "floor": (0.55, 0.52, 0.45, 1.0),  # grey-beige (not a detector class)
+}
+#: The classes :meth:`SimWorld.boxes_from_segmentation` reports.
+DETECTOR_CLASSES = ("flange", "peg", "hole", "rack")
+
+
+class ContactModel(Protocol):
+    """A millimetre-accurate contact model driven by the arm (implemented elsewhere).
+
+    ``step`` gets ``T_base_flange`` (4x4, metres) each physics step and returns the contact
+    wrench ``[fx, fy, fz, tx, ty, tz]`` (N, N*m) that the tool exerts on the sensor, expressed in
+    the ``ft_sensor`` frame; the world adds it to the payload wrench the F/T sensor reads. An
+    optional ``reset()`` is called by :meth:`SimWorld.reset`.
+    """
+
+    def step(self, T_base_flange: np.ndarray, dt_s: float) -> np.ndarray: ...
+
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ToolPlacement:
+    """Where one tool flange sits on the rack, in the rack frame (top face centre of the rack)."""
+
+    x_m: float
+    """Along the rack's x axis, metres."""
+    y_m: float = 0.0
+    """Along the rack's y axis, metres."""
+    yaw_rad: float = 0.0
+    """Rotation of the hole pattern about the vertical, radians."""
+
+
+@dataclass(frozen=True)
+class SimWorldConfig:
+    """Everything that defines the simulated cell. Lengths in metres, angles in radians, base
+    frame unless a name says otherwise."""
+
+    physics_dt_s: float = 0.001
+    """Physics step. 1 ms (1 kHz) is what the UR10 arm world was validated at."""
+    solver_iterations: int = 50
+    """Constraint solver iterations per step (PyBullet default 50)."""
+    gravity_m_s2: float = GRAVITY_M_S2
+    """Gravity magnitude, acting along -z of the base frame."""
+    q_home_rad: tuple[float, float, float, float, float, float] = (
+        -2.9586, -1.8456, 2.1917, -1.9169, -1.5708, -1.3878,
+    )
+    """Initial joint positions: tool0 about 0.25 m above the middle tool flange, pointing down."""
+    joint_position_gain: float = 0.1
+    """PyBullet POSITION_CONTROL position gain (fraction of the position error corrected per
+    step, as a velocity target)."""
+    joint_velocity_gain: float = 1.0
+    """PyBullet POSITION_CONTROL velocity gain."""
+    joint_force_limit_nm: tuple[float, float, float, float, float, float] = (
+        330.0, 330.0, 150.0, 54.0, 54.0, 54.0,
+    )
+    """Joint torque limits (UR10 rated joint torques, as in the URDF)."""
+    ft_body_mass_kg: float = 0.03
+    """Mass of the sensor half beyond its measurement plane (counts as payload)."""
+    flange_mass_kg: float = 0.35
+    """Mass of the end flange that carries the pegs."""
+    flange_radius_m: float = 0.045
+    """Radius of the arm's end flange (and of each tool flange)."""
+    peg_mass_kg: float = 0.015
+    """Mass of one peg (steel, 12.86 x 14.4 mm is about 15 g)."""
+    peg_diameter_m: float = 0.01286
+    """Peg diameter, paper Table 2."""
+    hole_diameter_m: float = 0.013
+    """Hole diameter in the tool flanges, paper Table 2."""
+    hole_depth_m: float = 0.0186
+    """Hole depth in the tool flanges, paper Table 2."""
+    tool_flange_thickness_m: float = 0.025
+    """Thickness of a tool flange (must exceed the hole depth)."""
+    floor_height_m: float = 0.0
+    """Height of the floor/platform the rack stands on (base frame z)."""
+    rack_pose_b: tuple[Vec3, Vec3] = ((0.45, 0.25, 0.10), (0.0, 0.0, 0.0))
+    """Rack frame (centre of the rack's top face), (xyz m, roll-pitch-yaw rad) in base."""
+    rack_size_m: Vec3 = (0.50, 0.16, 0.02)
+    """Rack top plate size (x, y, thickness); legs reach down to the floor."""
+    tools: tuple[ToolPlacement, ...] = (
+        ToolPlacement(-0.15), ToolPlacement(0.0), ToolPlacement(0.15),
+    )
+    """Tool flanges standing on the rack (1 to 5)."""
+    camera_width_px: int = 640
+    """Rendered image width (D435i colour: 640 or 320 at 69 deg HFOV)."""
+    camera_height_px: int = 480
+    """Rendered image height."""
+    camera_hfov_deg: float = 69.0
+    """Horizontal field of view; fx = fy = (width/2) / tan(hfov/2), principal point centred."""
+    camera_near_m: float = 0.05
+    """Near clip plane of the renderer."""
+    camera_far_m: float = 10.0
+    """Far clip plane of the renderer (nothing beyond it is seen)."""
+    depth_min_m: float = 0.2
+    """Closer than this the depth sensor returns 0 (D435i min-Z is about 0.18-0.28 m)."""
+    depth_max_m: float = 6.0
+    """Farther than this depth returns 0."""
+    depth_noise_z2_1_m: float = 0.0
+    """Depth noise standard deviation per z^2: sigma_m = coeff * z_m**2 (D435i about 0.002-0.004)."""
+    depth_hole_fraction: float = 0.0
+    """Fraction of depth pixels randomly set to 0 (no return), 0 to 1."""
+    depth_unit_m: float = 0.0
+    """Depth quantisation step (D435i: 0.001); 0 keeps float depth."""
+    camera_shadows: bool = False
+    """Cast shadows in the renders (slower)."""
+    light_direction: Vec3 = (0.4, -0.6, 1.0)
+    """Light direction (towards the light) in the base frame."""
+    ft_noise_force_std_n: float = 0.0
+    """Gaussian noise added to each force reading (ATI Mini45 about 0.02-0.06 N)."""
+    ft_noise_torque_std_nm: float = 0.0
+    """Gaussian noise added to each torque reading."""
+    servo_accel_limit_rad_s2: float = 15.0
+    """Acceleration limit of the servo set-point filter (servo_joint), every joint."""
+    servo_blend_s: float = 0.004
+    """Time constant with which the servo set-point closes a small gap to the target."""
+    protective_stop_decel_rad_s2: float = 10.0
+    """Deceleration of a protective stop (leading joint)."""
+    move_pose_rot_speed_rad_s: float = 1.0
+    """Angular speed cap of a Cartesian move (move_pose) for the orientation change."""
+    move_pose_rot_accel_rad_s2: float = 4.0
+    """Angular acceleration cap of a Cartesian move."""
+    move_pose_waypoint_dt_s: float = 0.004
+    """Time between the IK waypoints of a Cartesian move (joint-linear in between)."""
+    seed: int = 0
+    """Seed of the noise generators (depth, F/T)."""
+    tool_geometry: ToolGeometry = field(default_factory=ToolGeometry)
+    """Tool geometry shared with the kinematics (F/T offset, flange offset, pegs, camera pose)."""
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.physics_dt_s <= 0.01):
+            raise ConfigError(f"physics_dt_s must be in (0, 0.01], got {self.physics_dt_s}")
+        if len(self.q_home_rad) != 6 or len(self.joint_force_limit_nm) != 6:
+            raise ConfigError("q_home_rad and joint_force_limit_nm need 6 values")
+        if not 1 <= len(self.tools) <= 5:
+            raise ConfigError(f"tools: 1 to 5 tool flanges, got {len(self.tools)}")
+        if self.camera_width_px < 16 or self.camera_height_px < 16:
+            raise ConfigError("camera image must be at least 16x16")
+        if not 0.0 <= self.depth_hole_fraction <= 1.0:
+            raise ConfigError("depth_hole_fraction must be in [0, 1]")
+        if self.hole_depth_m >= self.tool_flange_thickness_m:
+            raise ConfigError("tool_flange_thickness_m must exceed hole_depth_m")
+        if self.hole_diameter_m <= self.peg_diameter_m:
+            raise ConfigError("hole_diameter_m must exceed peg_diameter_m")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+_RZ_PI = np.diag([-1.0, -1.0, 1.0, 1.0])
+T_WORLD_BASE = _RZ_PI.copy()
+"""Pose of the controller base in the PyBullet world (= URDF base_link): Rz(pi)."""
+T_BASE_WORLD = _RZ_PI.copy()  # Rz(pi) is its own inverse
+_TINY_RENDERER_PIXEL_OFFSET = (0.0, 1.0)
+"""(x, y) pixel offset between pinhole coordinates and PyBullet's tiny renderer raster."""
+
+
+def rpy_matrix(xyz: Vec3, rpy: Vec3) -> np.ndarray:
+    """4x4 from xyz and roll-pitch-yaw (URDF convention, R = Rz(y) Ry(p) Rx(r))."""
+    T = np.eye(4)
+    T[:3, :3] = np.array(pb.getMatrixFromQuaternion(pb.getQuaternionFromEuler(rpy))).reshape(3, 3)
+    T[:3, 3] = xyz
+    return T
+
+
+def _pose_matrix(pos: tuple[float, ...], quat_xyzw: tuple[float, ...]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(np.asarray(quat_xyzw, dtype=np.float64))
+    T[:3, 3] = pos
+    return T
+
+
+def _pq(T: np.ndarray) -> tuple[list[float], list[float]]:
+    return T[:3, 3].tolist(), matrix_to_quat(T[:3, :3]).tolist()
+
+
+def _tool_urdf(cfg: SimWorldConfig) -> str:
+    """URDF snippet appended to the UR10: tool0 -> ft_sensor -> end_flange -> pegs."""
+    g = cfg.tool_geometry
+    c = CLASS_COLOURS_RGBA
+
+    def rgba(name: str) -> str:
+        return " ".join(f"{v:.3f}" for v in c[name])
+
+    def cyl_inertia(m: float, r: float, h: float) -> str:
+        ixx = m * (3 * r * r + h * h) / 12.0
+        izz = m * r * r / 2.0
+        return f'<inertia ixx="{ixx:.9g}" iyy="{ixx:.9g}" izz="{izz:.9g}" ixy="0" ixz="0" iyz="0"/>'
+
+    sensor_h = 2.0 * g.ft_offset_m  # sensor body straddles its measurement plane
+    flange_h = g.flange_offset_m - sensor_h
+    if flange_h <= 0.002:
+        raise ConfigError("ToolGeometry: flange_offset_m must exceed 2*ft_offset_m + 2 mm")
+    sensor_r = 0.0225
+    rf = cfg.flange_radius_m
+    rp = cfg.peg_diameter_m / 2.0
+    L = g.peg_length_m
+    # Link frames: ft_sensor at the measurement plane; end_flange at the peg face; pegs at tips.
+    s = f"""
+  <link name="ft_sensor">
+    <inertial><origin xyz="0 0 {g.ft_offset_m / 2:.9g}"/><mass value="{cfg.ft_body_mass_kg:.9g}"/>
+      {cyl_inertia(cfg.ft_body_mass_kg, sensor_r, g.ft_offset_m)}</inertial>
+    <visual><origin xyz="0 0 0"/><geometry><cylinder radius="{sensor_r}" length="{sensor_h:.9g}"/></geometry>
+      <material name="pdlor_sensor"><color rgba="{rgba('sensor')}"/></material></visual>
+  </link>
+  <joint name="ft_sensor_joint" type="fixed">
+    <parent link="tool0"/><child link="ft_sensor"/><origin xyz="0 0 {g.ft_offset_m:.9g}" rpy="0 0 0"/>
+  </joint>
+  <link name="end_flange">
+    <inertial><origin xyz="0 0 {-flange_h / 2:.9g}"/><mass value="{cfg.flange_mass_kg:.9g}"/>
+      {cyl_inertia(cfg.flange_mass_kg, rf, flange_h)}</inertial>
+    <visual><origin xyz="0 0 {-flange_h / 2:.9g}"/><geometry><cylinder radius="{rf}" length="{flange_h:.9g}"/></geometry>
+      <material name="pdlor_flange"><color rgba="{rgba('flange')}"/></material></visual>
+    <collision><origin xyz="0 0 {-flange_h / 2:.9g}"/><geometry><cylinder radius="{rf}" length="{flange_h:.9g}"/></geometry></collision>
+  </link>
+  <joint name="end_flange_joint" type="fixed">
+    <parent link="ft_sensor"/><child link="end_flange"/>
+    <origin xyz="0 0 {g.flange_offset_m - g.ft_offset_m:.9g}" rpy="0 0 0"/>
+  </joint>
+"""
+    for i, (x, y) in enumerate(g.peg_positions_m):
+        s += f"""
+  <link name="peg{i}">
+    <inertial><origin xyz="0 0 {-L / 2:.9g}"/><mass value="{cfg.peg_mass_kg:.9g}"/>
+      {cyl_inertia(cfg.peg_mass_kg, rp, L)}</inertial>
+    <visual><origin xyz="0 0 {-L / 2:.9g}"/><geometry><cylinder radius="{rp:.9g}" length="{L:.9g}"/></geometry>
+      <material name="pdlor_peg"><color rgba="{rgba('peg')}"/></material></visual>
+    <collision><origin xyz="0 0 {-L / 2:.9g}"/><geometry><cylinder radius="{rp:.9g}" length="{L:.9g}"/></geometry></collision>
+  </link>
+  <joint name="peg{i}_joint" type="fixed">
+    <parent link="end_flange"/><child link="peg{i}"/><origin xyz="{x:.9g} {y:.9g} {L:.9g}" rpy="0 0 0"/>
+  </joint>
+"""
+    return s
+
+
+def _arm_urdf(cfg: SimWorldConfig) -> Path:
+    text = resolved_urdf_path().read_text()
+    end = text.rfind("</robot>")
+    if end < 0:
+        raise ConfigError("UR10 URDF has no </robot> tag")
+    text = text[:end] + _tool_urdf(cfg) + text[end:]
+    out = Path(tempfile.gettempdir()) / f"pdlor_ur10_tool_{abs(hash(text))}.urdf"
+    if not out.exists() or out.read_text() != text:
+        tmp = out.with_suffix(f".{threading.get_ident()}.tmp")
+        tmp.write_text(text)
+        tmp.replace(out)
+    return out
+
+
+@dataclass(frozen=True)
+class LabelledBox:
+    """A 2-D bounding box of one visible object instance, pixels, inclusive-exclusive."""
+
+    label: str
+    """Class: one of ``DETECTOR_CLASSES``."""
+    name: str
+    """Instance name, as in :meth:`SimWorld.object_poses_b` (e.g. ``tool_flange1``, ``hole1_2``)."""
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    pixels: int
+    """Number of visible pixels of the instance."""
+
+
+# ----------------------------------------------------------------------------- the world
+
+
+class SimWorld:
+    """The simulated robot cell. Owns one PyBullet DIRECT client (see module docstring)."""
+
+    def __init__(self, config: SimWorldConfig | None = None) -> None:
+        self.config = cfg = config or SimWorldConfig()
+        self.lock = threading.RLock()
+        self.clock = SteppedClock()
+        self.physics_dt_s = float(cfg.physics_dt_s)
+        self.kinematics = UR10Kinematics(tool=cfg.tool_geometry)
+        self.camera_pose_b = self.kinematics.T_base_camera.copy()
+        self.rng = np.random.default_rng(cfg.seed)
+        self._contact_model: ContactModel | None = None
+        self._contact_wrench_ft = np.zeros(6)
+        self._steps = 0
+        self._closed = False
+        self._arm: SimArm | None = None
+        self._ft: SimForceTorque | None = None
+        self._camera: SimCamera | None = None
+        self._q_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+
+        self.cid = pb.connect(pb.DIRECT)
+        if self.cid < 0:
+            raise NotConnectedError("pybullet: cannot open a DIRECT physics client")
+        try:
+            self._build()
+        except Exception:
+            pb.disconnect(self.cid)
+            self._closed = True
+            raise
+
+    # ------------------------------------------------------------------ construction
+
+    def _build(self) -> None:
+        cfg, cid = self.config, self.cid
+        pb.resetSimulation(physicsClientId=cid)
+        pb.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt_s, numSolverIterations=cfg.solver_iterations,
+                                     numSubSteps=0, physicsClientId=cid)
+        pb.setGravity(0.0, 0.0, -cfg.gravity_m_s2, physicsClientId=cid)
+        # Semantic map for segmentation: (body, link) -> (class, instance).
+        self._labels: dict[tuple[int, int], tuple[str, str]] = {}
+
+        # Floor: infinite collision plane, a large thin box as its visual (the tiny renderer
+        # draws boxes reliably).
+        fz = cfg.floor_height_m
+        col = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[3.0, 3.0, 0.005], visualFramePosition=[0, 0, -0.005],
+                                   rgbaColor=CLASS_COLOURS_RGBA["floor"], physicsClientId=cid)
+        self.floor_id = pb.createMultiBody(0.0, col, vis, basePosition=[0, 0, fz], physicsClientId=cid)
+
+        # Arm with the tool chain.
+        self.arm_id = pb.loadURDF(str(_arm_urdf(cfg)), basePosition=[0, 0, 0], useFixedBase=True,
+                                  flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
+        link_index: dict[str, int] = {}
+        joint_index: dict[str, int] = {}
+        for j in range(pb.getNumJoints(self.arm_id, physicsClientId=cid)):
+            info = pb.getJointInfo(self.arm_id, j, physicsClientId=cid)
+            joint_index[info[1].decode()] = j
+            link_index[info[12].decode()] = j
+        self.link_index = link_index
+        self.joint_ids = [joint_index[n] for n in JOINT_NAMES]
+        self.tool0_link = link_index["tool0"]
+        self.ft_joint = joint_index["ft_sensor_joint"]
+        self.flange_link = link_index["end_flange"]
+        self.peg_links = [link_index[f"peg{i}"] for i in range(self.kinematics.n_pegs)]
+        self._tool_links = [link_index["ft_sensor"], self.flange_link, *self.peg_links]
+        for j in range(pb.getNumJoints(self.arm_id, physicsClientId=cid)):
+            pb.changeDynamics(self.arm_id, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                              physicsClientId=cid)
+            pb.setJointMotorControl2(self.arm_id, j, pb.VELOCITY_CONTROL, force=0.0, physicsClientId=cid)
+        pb.enableJointForceTorqueSensor(self.arm_id, self.ft_joint, True, physicsClientId=cid)
+        # Centre of mass of the sensor link in its frame (ft_sensor): PyBullet's reaction moment
+        # is taken about it.
+        self._ft_com_offset = np.asarray(
+            pb.getDynamicsInfo(self.arm_id, self.ft_joint, physicsClientId=cid)[3], dtype=np.float64)
+        self._labels[(self.arm_id, self.flange_link)] = ("flange", "end_flange")
+        for i, li in enumerate(self.peg_links):
+            self._labels[(self.arm_id, li)] = ("peg", f"peg{i}")
+        self._forces = list(cfg.joint_force_limit_nm)
+        self._kp = [cfg.joint_position_gain] * 6
+        self._kd = [cfg.joint_velocity_gain] * 6
+
+        self._build_rack()
+        self.reset()
+
+    def _build_rack(self) -> None:
+        cfg, cid = self.config, self.cid
+        c = CLASS_COLOURS_RGBA
+        xyz, rpy = cfg.rack_pose_b
+        self.T_base_rack = rpy_matrix(xyz, rpy)
+        sx, sy, sz = cfg.rack_size_m
+        top_z = float(xyz[2])
+        leg_h = top_z - sz - cfg.floor_height_m
+        if leg_h < 0.0:
+            raise ConfigError("rack_pose_b: rack top must be at least its thickness above the floor")
+        # Rack: top plate (base of the multibody) plus four legs as links (one visual each).
+        plate_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2],
+                                            collisionFramePosition=[0, 0, -sz / 2], physicsClientId=cid)
+        plate_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2],
+                                         visualFramePosition=[0, 0, -sz / 2], rgbaColor=c["rack"], physicsClientId=cid)
+        leg_shapes_c, leg_shapes_v, leg_pos = [], [], []
+        if leg_h > 1e-4:
+            lw = 0.03
+            for lx in (-sx / 2 + lw / 2, sx / 2 - lw / 2):
+                for ly in (-sy / 2 + lw / 2, sy / 2 - lw / 2):
+                    leg_shapes_c.append(pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[lw / 2, lw / 2, leg_h / 2],
+                                                                physicsClientId=cid))
+                    leg_shapes_v.append(pb.createVisualShape(pb.GEOM_BOX, halfExtents=[lw / 2, lw / 2, leg_h / 2],
+                                                             rgbaColor=c["rack"], physicsClientId=cid))
+                    leg_pos.append([lx, ly, -sz - leg_h / 2])
+        n = len(leg_pos)
+        pos_w, quat_w = _pq(T_WORLD_BASE @ self.T_base_rack)
+        self.rack_id = pb.createMultiBody(
+            0.0, plate_col, plate_vis, basePosition=pos_w, baseOrientation=quat_w,
+            linkMasses=[0.0] * n, linkCollisionShapeIndices=leg_shapes_c, linkVisualShapeIndices=leg_shapes_v,
+            linkPositions=leg_pos, linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
+            linkJointTypes=[pb.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n, physicsClientId=cid)
+        for li in range(-1, n):
+            self._labels[(self.rack_id, li)] = ("rack", "rack")
+
+        # Tool flanges: a cylinder (base) with one thin dark disc per hole (links), so each hole
+        # is its own segmentation instance. Tool frame: centre of the top face, z pointing down
+        # into the flange (the insertion direction, like tool0 z when inserting).
+        self.tool_ids: list[int] = []
+        self._T_rack_tool0: list[np.ndarray] = []
+        th = cfg.tool_flange_thickness_m
+        rf = cfg.flange_radius_m
+        rh = cfg.hole_diameter_m / 2.0
+        disc_h = 0.0006
+        g = cfg.tool_geometry
+        flip = rpy_matrix((0, 0, 0), (math.pi, 0.0, 0.0))  # z down
+        for i, tp in enumerate(cfg.tools):
+            T_rack_tool = rpy_matrix((tp.x_m, tp.y_m, th), (0, 0, tp.yaw_rad)) @ flip
+            self._T_rack_tool0.append(T_rack_tool)
+            # In the tool frame z points down: the body spans z in [0, th].
+            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=rf, height=th, collisionFramePosition=[0, 0, th / 2],
+                                          physicsClientId=cid)
+            vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=rf, length=th, visualFramePosition=[0, 0, th / 2],
+                                       rgbaColor=c["flange"], physicsClientId=cid)
+            hv = [pb.createVisualShape(pb.GEOM_CYLINDER, radius=rh, length=disc_h, rgbaColor=c["hole"],
+                                       physicsClientId=cid) for _ in g.peg_positions_m]
+            k = len(hv)
+            # Disc centred slightly above the top face (-z in the tool frame) so it is drawn.
+            hole_pos = [[x, y, -disc_h / 2 + 0.0001] for (x, y) in g.peg_positions_m]
+            T_w = T_WORLD_BASE @ self.T_base_rack @ T_rack_tool
+            pos_w, quat_w = _pq(T_w)
+            bid = pb.createMultiBody(
+                0.0, col, vis, basePosition=pos_w, baseOrientation=quat_w,
+                linkMasses=[0.0] * k, linkCollisionShapeIndices=[-1] * k, linkVisualShapeIndices=hv,
+                linkPositions=hole_pos, linkOrientations=[[0, 0, 0, 1]] * k,
+                linkInertialFramePositions=[[0, 0, 0]] * k, linkInertialFrameOrientations=[[0, 0, 0, 1]] * k,
+                linkParentIndices=[0] * k, linkJointTypes=[pb.JOINT_FIXED] * k, linkJointAxis=[[0, 0, 1]] * k,
+                physicsClientId=cid)
+            self.tool_ids.append(bid)
+            self._labels[(bid, -1)] = ("flange", f"tool_flange{i}")
+            for j in range(k):
+                self._labels[(bid, j)] = ("hole", f"hole{i}_{j}")
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def close(self) -> None:
+        """Shut the devices down and disconnect PyBullet. Idempotent."""
+        with self.lock:
+            if self._closed:
+                return
+            for d in (self._arm, self._ft, self._camera):
+                if d is not None:
+                    d.shutdown()
+            self._closed = True
+            try:
+                pb.disconnect(self.cid)
+            except pb.error:
+                pass
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> SimWorld:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise NotConnectedError("SimWorld is closed")
+
+    def devices(self) -> DeviceSet:
+        """The simulated arm, F/T sensor and camera (created once, UNCONFIGURED at first)."""
+        from pdlor.drivers.base import DeviceSet
+        from pdlor.sim_hardware.devices import SimArm, SimCamera, SimForceTorque
+
+        with self.lock:
+            self._check_open()
+            if self._arm is None:
+                self._arm = SimArm(self)
+                self._ft = SimForceTorque(self)
+                self._camera = SimCamera(self)
+            assert self._ft is not None
+            return DeviceSet(arm=self._arm, ft=self._ft, camera=self._camera)
+
+    def reset(self, q_rad: np.ndarray | None = None) -> None:
+        """Back to the initial state: arm at ``q_rad`` (default ``q_home_rad``) at rest and holding,
+        tool flanges at their configured places, safety state normal, contact model reset.
+        The clock keeps running (timestamps stay monotonic)."""
+        with self.lock:
+            self._check_open()
+            q = np.asarray(self.config.q_home_rad if q_rad is None else q_rad, dtype=np.float64)
+            if q.shape != (6,) or not np.all(np.isfinite(q)):
+                raise LimitViolation(f"reset: q_rad must be 6 finite values, got {q}")
+            if np.any(q < self.kinematics.q_min_rad) or np.any(q > self.kinematics.q_max_rad):
+                raise LimitViolation(f"reset: q_rad outside the joint limits: {q}")
+            for j, qj in zip(self.joint_ids, q, strict=True):
+                pb.resetJointState(self.arm_id, j, float(qj), 0.0, physicsClientId=self.cid)
+            self._apply_drive(q, np.zeros(6))
+            for i in range(len(self.tool_ids)):
+                self.set_tool_pose(i, self.T_base_rack @ self._T_rack_tool0[i])
+            self._q_cache = None
+            self._contact_wrench_ft = np.zeros(6)
+            if self._contact_model is not None and hasattr(self._contact_model, "reset"):
+                self._contact_model.reset()
+            if self._arm is not None:
+                self._arm._on_world_reset(q)
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, n: int = 1) -> float:
+        """Advance ``n`` physics steps (applying the arm's commands each step); returns sim time."""
+        if n < 0:
+            raise LimitViolation(f"step: n must be >= 0, got {n}")
+        dt = self.physics_dt_s
+        with self.lock:
+            self._check_open()
+            arm = self._arm
+            cm = self._contact_model
+            for _ in range(n):
+                if arm is not None:
+                    # Set-points are for the start of the step: PyBullet's position motor ends
+                    # the step at set-point + target velocity * dt.
+                    arm._pre_step(self.clock.now_s(), dt)
+                pb.stepSimulation(physicsClientId=self.cid)
+                self._steps += 1
+                self._q_cache = None
+                self.clock.advance(dt)
+                if cm is not None:
+                    q, _ = self.joint_state()
+                    w = np.asarray(cm.step(self.kinematics.fk(q, "flange"), dt), dtype=np.float64)
+                    if w.shape == (6,) and np.all(np.isfinite(w)):
+                        self._contact_wrench_ft = w
+                    else:
+                        self._contact_wrench_ft = np.zeros(6)
+                        raise LimitViolation(f"contact model returned a bad wrench: {w!r}")
+            return self.clock.now_s()
+
+    @property
+    def steps(self) -> int:
+        """Physics steps taken since construction."""
+        return self._steps
+
+    def set_contact_model(self, model: ContactModel | None) -> None:
+        """Use ``model`` for the contact wrench (None: PyBullet's own coarse contacts only).
+
+        While a model is set, the coarse collisions between the arm's tool (sensor, flange, pegs)
+        and the tool flanges/rack are disabled, so the contact cell alone decides."""
+        with self.lock:
+            self._check_open()
+            self._contact_model = model
+            self._contact_wrench_ft = np.zeros(6)
+            enable = 0 if model is not None else 1
+            for li in self._tool_links:
+                for bid in [self.rack_id, *self.tool_ids]:
+                    nl = pb.getNumJoints(bid, physicsClientId=self.cid)
+                    for lj in range(-1, nl):
+                        pb.setCollisionFilterPair(self.arm_id, bid, li, lj, enable, physicsClientId=self.cid)
+
+    @property
+    def contact_model(self) -> ContactModel | None:
+        return self._contact_model
+
+    # ------------------------------------------------------------------ arm internals
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q_rad, dq_rad_s) of the six arm joints now (cached per physics step; copies)."""
+        with self.lock:
+            self._check_open()
+            c = self._q_cache
+            if c is None or c[0] != self._steps:
+                st = pb.getJointStates(self.arm_id, self.joint_ids, physicsClientId=self.cid)
+                q = np.fromiter((s[0] for s in st), dtype=np.float64, count=6)
+                dq = np.fromiter((s[1] for s in st), dtype=np.float64, count=6)
+                c = self._q_cache = (self._steps, q, dq)
+            return c[1].copy(), c[2].copy()
+
+    def _apply_drive(self, q_target: np.ndarray, dq_target: np.ndarray) -> None:
+        pb.setJointMotorControlArray(self.arm_id, self.joint_ids, pb.POSITION_CONTROL,
+                                     targetPositions=q_target.tolist(), targetVelocities=dq_target.tolist(),
+                                     forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
+                                     physicsClientId=self.cid)
+
+    def link_pose_b(self, link: int | str) -> np.ndarray:
+        """PyBullet's pose of an arm link frame (URDF link frame), in base: ``T_base_link``."""
+        with self.lock:
+            self._check_open()
+            li = self.link_index[link] if isinstance(link, str) else link
+            st = pb.getLinkState(self.arm_id, li, computeForwardKinematics=True, physicsClientId=self.cid)
+            return T_BASE_WORLD @ _pose_matrix(st[4], st[5])
+
+    # ------------------------------------------------------------------ F/T internals
+
+    def ft_raw_ft(self) -> np.ndarray:
+        """Wrench the tool exerts on the sensor in the ``ft_sensor`` frame, before bias and noise:
+        PyBullet's reaction at the sensor joint plus the contact model's wrench (N, N*m)."""
+        with self.lock:
+            self._check_open()
+            r = pb.getJointState(self.arm_id, self.ft_joint, physicsClientId=self.cid)[2]
+            # PyBullet reports the reaction that the parent exerts on the child (the tool), axes
+            # of the child's frame, moment about the child's centre of mass; the tool exerts the
+            # opposite on the sensor. Move the moment to the measurement point (link origin).
+            w = -np.asarray(r, dtype=np.float64)
+            w[3:] += np.cross(self._ft_com_offset, w[:3])
+            return w + self._contact_wrench_ft
+
+    # ------------------------------------------------------------------ objects
+
+    def set_tool_pose(self, index: int, T_base_tool: np.ndarray) -> None:
+        """Move tool flange ``index`` so its frame (top-face centre, z into the flange) is at
+        ``T_base_tool`` (e.g. to randomise tool placement per episode)."""
+        with self.lock:
+            self._check_open()
+            T = np.asarray(T_base_tool, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise LimitViolation("set_tool_pose: need a finite 4x4 matrix")
+            pos, quat = _pq(T_WORLD_BASE @ T)
+            pb.resetBasePositionAndOrientation(self.tool_ids[index], pos, quat, physicsClientId=self.cid)
+
+    def object_poses_b(self) -> dict[str, np.ndarray]:
+        """Ground-truth poses in base (4x4): ``rack`` (top-face centre), ``tool_flange<i>`` (tool flange
+        top-face centre, z down into the flange), ``hole<i>_<j>`` (hole mouth centre, z along the
+        hole axis into the flange), ``end_flange`` and ``peg<j>`` (tips) of the arm."""
+        with self.lock:
+            self._check_open()
+            out: dict[str, np.ndarray] = {"rack": self.T_base_rack.copy()}
+            g = self.config.tool_geometry
+            for i, bid in enumerate(self.tool_ids):
+                pos, quat = pb.getBasePositionAndOrientation(bid, physicsClientId=self.cid)
+                T = T_BASE_WORLD @ _pose_matrix(pos, quat)
+                out[f"tool_flange{i}"] = T
+                for j, (x, y) in enumerate(g.peg_positions_m):
+                    H = np.eye(4)
+                    H[:2, 3] = (x, y)
+                    out[f"hole{i}_{j}"] = T @ H
+            q, _ = self.joint_state()
+            out["end_flange"] = self.kinematics.fk(q, "flange")
+            for j in range(self.kinematics.n_pegs):
+                out[f"peg{j}"] = self.kinematics.fk(q, f"peg{j}")
+            return out
+
+    # ------------------------------------------------------------------ camera
+
+    def camera_intrinsics(self, width: int | None = None, height: int | None = None):  # noqa: ANN201
+        """:class:`~pdlor.drivers.base.CameraIntrinsics` for a render of ``width`` x ``height``."""
+        from pdlor.drivers.base import CameraIntrinsics
+
+        w = int(width or self.config.camera_width_px)
+        h = int(height or self.config.camera_height_px)
+        f = (w / 2.0) / math.tan(math.radians(self.config.camera_hfov_deg) / 2.0)
+        return CameraIntrinsics(w, h, f, f, (w - 1) / 2.0, (h - 1) / 2.0)
+
+    def _gl_matrices(self, K) -> tuple[list[float], list[float]]:  # noqa: ANN001
+        n, f = self.config.camera_near_m, self.config.camera_far_m
+        # View: inverse of the OpenGL camera pose (x right, y up, z backwards) in the world.
+        T_w_gl = T_WORLD_BASE @ self.camera_pose_b @ np.diag([1.0, -1.0, -1.0, 1.0])
+        view = np.linalg.inv(T_w_gl)
+        # Projection from pinhole intrinsics (pixel centres at integer coordinates). The tiny
+        # renderer samples pixel centres at integer screen x and writes rows one lower than the
+        # OpenGL convention (its y flip is H - y, not H - 1 - y); the +1 compensates. Calibrated
+        # against the exact ray-plane depth of the floor (median residual < 1 um, see tests).
+        W, H = K.width, K.height
+        cx, cy = K.cx + _TINY_RENDERER_PIXEL_OFFSET[0], K.cy + _TINY_RENDERER_PIXEL_OFFSET[1]
+        P = np.array([
+            [2 * K.fx / W, 0.0, 1.0 - 2 * cx / W, 0.0],
+            [0.0, 2 * K.fy / H, 2 * cy / H - 1.0, 0.0],
+            [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
+            [0.0, 0.0, -1.0, 0.0],
+        ])
+        return view.T.reshape(-1).tolist(), P.T.reshape(-1).tolist()
+
+    def render(self, width: int | None = None, height: int | None = None, *,
+               segmentation: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Render the camera: ``(rgb uint8 HxWx3, depth_m float32 HxW, seg int32 HxW | None)``.
+
+        Depth is the exact z distance along the optical axis (metres) from the depth buffer,
+        ``far*near / (far - (far - near) * d)``, with nothing applied yet: 0 only where no
+        surface was hit. ``seg`` holds PyBullet's ``body + ((link + 1) << 24)`` per pixel
+        (-1 for none) when asked for."""
+        K = self.camera_intrinsics(width, height)
+        with self.lock:
+            self._check_open()
+            view, proj = self._gl_matrices(K)
+            ld = (T_WORLD_BASE[:3, :3] @ np.asarray(self.config.light_direction)).tolist()
+            flags = pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else pb.ER_NO_SEGMENTATION_MASK
+            _, _, rgba, dbuf, seg = pb.getCameraImage(
+                K.width, K.height, viewMatrix=view, projectionMatrix=proj, renderer=pb.ER_TINY_RENDERER,
+                shadow=1 if self.config.camera_shadows else 0, lightDirection=ld, flags=flags,
+                physicsClientId=self.cid)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(K.height, K.width, 4)[:, :, :3].copy()
+        d = np.asarray(dbuf, dtype=np.float64).reshape(K.height, K.width)
+        n, f = self.config.camera_near_m, self.config.camera_far_m
+        z = f * n / (f - (f - n) * d)
+        z[d >= 1.0] = 0.0
+        segm = np.asarray(seg, dtype=np.int32).reshape(K.height, K.width) if segmentation else None
+        return rgb, z.astype(np.float32), segm
+
+    def boxes_from_segmentation(self, seg: np.ndarray) -> list[LabelledBox]:
+        """2-D boxes (pixels) of every visible flange, peg, hole and rack instance in ``seg`` (as
+        returned by :meth:`render` with ``segmentation=True``); occlusion is accounted for."""
+        seg = np.asarray(seg)
+        valid = seg >= 0
+        body = np.where(valid, seg & ((1 << 24) - 1), -1)
+        link = np.where(valid, (seg >> 24) - 1, -2)
+        groups: dict[str, tuple[str, np.ndarray]] = {}
+        for (b, li), (label, name) in self._labels.items():
+            m = (body == b) & (link == li)
+            if not m.any():
+                continue
+            if name in groups:
+                groups[name] = (label, groups[name][1] | m)
+            else:
+                groups[name] = (label, m)
+        out = []
+        for name, (label, m) in groups.items():
+            ys, xs = np.nonzero(m)
+            out.append(LabelledBox(label, name, int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1,
+                                   int(m.sum())))
+        out.sort(key=lambda b: (DETECTOR_CLASSES.index(b.label), b.name))
+        return out
+
+    def project_points(self, p_b: np.ndarray, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """Pixel coordinates ``(u, v, z_m)`` (N x 3) of base-frame points ``p_b`` (N x 3)."""
+        K = self.camera_intrinsics(width, height)
+        p = np.atleast_2d(np.asarray(p_b, dtype=np.float64))
+        T_cb = np.linalg.inv(self.camera_pose_b)
+        pc = p @ T_cb[:3, :3].T + T_cb[:3, 3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K.fx * pc[:, 0] / z + K.cx
+            v = K.fy * pc[:, 1] / z + K.cy
+        return np.stack([u, v, z], axis=1)

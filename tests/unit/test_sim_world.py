@@ -1,0 +1,478 @@
+"""The PyBullet robot cell: frames against the kinematics, arm motion, F/T, camera, safety."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+from pdlor.drivers.base import Lifecycle, RobotMode, SafetyMode
+from pdlor.errors import LifecycleError, LimitViolation, NotConnectedError, SafetyStop
+from pdlor.geometry import Pose, rotation_angle_rad
+from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld, SimWorldConfig
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = SimWorld(SimWorldConfig())
+    yield w
+    w.close()
+
+
+@pytest.fixture
+def w(world):
+    """The shared world, reset to home with an active arm (each test starts clean)."""
+    world.set_contact_model(None)
+    world.reset()
+    devs = world.devices()
+    if devs.arm.lifecycle is not Lifecycle.ACTIVE:
+        devs.arm.activate()
+    world.step(5)
+    return world
+
+
+def _payload_mass(cfg: SimWorldConfig) -> float:
+    return cfg.ft_body_mass_kg + cfg.flange_mass_kg + len(cfg.tool_geometry.peg_positions_m) * cfg.peg_mass_kg
+
+
+# ----------------------------------------------------------------------------- frames and time
+
+
+def test_steps_advance_the_clock_and_pybullet_frames_equal_kinematics(w):
+    t0, n0 = w.clock.now_s(), w.steps
+    w.step(250)
+    assert w.clock.now_s() == pytest.approx(t0 + 250 * 0.001, abs=1e-12)
+    assert w.steps == n0 + 250
+    rng = np.random.default_rng(3)
+    kin = w.kinematics
+    for _ in range(5):
+        q = rng.uniform(-2.5, 2.5, 6)
+        q[2] = rng.uniform(-2.8, 2.8)
+        w.reset(q)
+        w.step(1)
+        q_now, _ = w.joint_state()
+        for link, frame in [("tool0", "tool0"), ("ft_sensor", "ft_sensor"), ("end_flange", "flange"),
+                            ("peg0", "peg0"), ("peg2", "peg2")]:
+            T_pb = w.link_pose_b(link)
+            T_kin = kin.fk(q_now, frame)
+            assert np.linalg.norm(T_pb[:3, 3] - T_kin[:3, 3]) < 1e-6, link
+            assert rotation_angle_rad(T_pb[:3, :3], T_kin[:3, :3]) < 1e-6, link
+    state = w.devices().arm.read()
+    assert state.tcp_pose_b.frame == "base" and state.tcp_pose_b.child == "tool0"
+    assert np.allclose(state.tcp_pose_b.matrix(), kin.fk(state.q_rad), atol=1e-9)
+    assert state.stamp_s == w.clock.now_s()
+
+
+def test_home_pose_holds_still_above_the_rack(w):
+    arm = w.devices().arm
+    q0 = arm.read().q_rad
+    w.step(1000)
+    s = arm.read()
+    assert np.max(np.abs(s.q_rad - q0)) < 1e-4  # gravity does not make it sag
+    poses = w.object_poses_b()
+    p_tcp = s.tcp_pose_b.position_m
+    p_tool = poses["tool_flange1"][:3, 3]
+    assert np.linalg.norm(p_tcp[:2] - p_tool[:2]) < 0.02
+    assert p_tcp[2] - p_tool[2] > 0.15
+    assert s.tcp_pose_b.matrix()[2, 2] < -0.99  # tool0 z points down
+
+
+# ----------------------------------------------------------------------------- arm motion
+
+
+def test_servo_at_500hz_tracks_within_a_milliradian(w):
+    arm = w.devices().arm
+    q0 = arm.read().q_rad
+    dq = np.array([0.3, -0.2, 0.25, 0.2, -0.3, 0.4])
+    T = 1.5
+    worst_moving = 0.0
+    n = int(T / 0.002)
+    for k in range(1, n + 1):
+        s = 0.5 - 0.5 * math.cos(math.pi * k / n)  # smooth from 0 to 1
+        target = q0 + s * dq
+        arm.servo_joint(target)
+        w.step(2)
+        if k > 25:
+            worst_moving = max(worst_moving, float(np.max(np.abs(arm.read().q_rad - target))))
+    w.step(300)
+    err = np.max(np.abs(arm.read().q_rad - (q0 + dq)))
+    assert err < 1e-3
+    # Peak speed 0.42 rad/s: within 1 mrad of the latest target while moving too.
+    assert worst_moving < 1e-3
+    assert arm.mode == "servo"
+
+
+def test_servo_step_is_rate_limited_and_settles(w):
+    arm = w.devices().arm
+    q0 = arm.read().q_rad
+    target = q0 + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+    arm.servo_joint(target)
+    peak = 0.0
+    for _ in range(600):
+        w.step(1)
+        peak = max(peak, float(np.max(np.abs(arm.read().dq_rad_s))))
+    assert peak <= arm.limits.dq_max_rad_s[5] * 1.02
+    assert np.max(np.abs(arm.read().q_rad - target)) < 1e-3
+
+
+def test_move_joint_is_synchronised_respects_speed_and_arrives(w):
+    arm = w.devices().arm
+    q0 = arm.read().q_rad
+    d = np.array([0.6, -0.3, 0.4, 0.2, -0.5, 0.3])
+    q1 = q0 + d
+    speed, accel = 0.8, 2.0
+    arm.move_joint(q1, speed, accel)
+    assert arm.is_moving
+    peak, steps, fractions = 0.0, 0, []
+    while not arm.motion_done and steps < 5000:
+        w.step(1)
+        steps += 1
+        s = arm.read()
+        peak = max(peak, float(np.max(np.abs(s.dq_rad_s))))
+        if steps == 500:
+            fractions = (s.q_rad - q0) / d
+    assert np.max(np.abs(arm.read().q_rad - q1)) < 1e-3
+    assert peak <= speed * 1.02
+    # Trapezoid: 0.6 rad at 0.8 rad/s, 2 rad/s^2 -> 0.6/0.8 + 0.4 = 1.15 s (plus settling).
+    assert 1.1 < steps * 0.001 < 1.35
+    assert np.ptp(fractions) < 0.01  # all joints the same fraction of the way mid-move
+
+
+def test_move_pose_goes_in_a_straight_line_to_the_pose(w):
+    arm = w.devices().arm
+    s0 = arm.read()
+    T0 = s0.tcp_pose_b.matrix()
+    T1 = T0.copy()
+    T1[:3, 3] += [0.10, -0.12, -0.08]
+    c, s = math.cos(0.3), math.sin(0.3)
+    T1[:3, :3] = T0[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    arm.move_pose(Pose.from_matrix(T1), 0.2, 1.0)
+    p0, p1 = T0[:3, 3], T1[:3, 3]
+    u = (p1 - p0) / np.linalg.norm(p1 - p0)
+    dev = 0.0
+    for _ in range(4000):
+        w.step(1)
+        p = arm.read().tcp_pose_b.position_m
+        r = p - p0
+        dev = max(dev, float(np.linalg.norm(r - np.dot(r, u) * u)))
+        if arm.motion_done:
+            break
+    T = arm.read().tcp_pose_b.matrix()
+    assert np.linalg.norm(T[:3, 3] - p1) < 1e-3
+    assert rotation_angle_rad(T[:3, :3], T1[:3, :3]) < 1e-3
+    assert dev < 1e-3
+
+
+def test_move_pose_of_the_peg_frame_and_unreachable_pose(w):
+    arm = w.devices().arm
+    kin = w.kinematics
+    q0 = arm.read().q_rad
+    T = kin.fk(q0, "peg0")
+    T[:3, 3] += [0.0, 0.0, -0.05]
+    arm.move_pose(Pose.from_matrix(T, "base", "peg0"), 0.1, 1.0)
+    for _ in range(3000):
+        w.step(1)
+        if arm.motion_done:
+            break
+    assert np.linalg.norm(kin.fk(arm.read().q_rad, "peg0")[:3, 3] - T[:3, 3]) < 1e-3
+    q_before = arm.read().q_rad
+    far = Pose(np.array([2.5, 0.0, 0.5]), np.array([1.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(LimitViolation):
+        arm.move_pose(far)
+    with pytest.raises(LimitViolation):
+        arm.move_pose(Pose(np.zeros(3), np.array([0, 0, 0, 1.0]), frame="camera_color_optical"))
+    w.step(200)
+    assert np.max(np.abs(arm.read().q_rad - q_before)) < 1e-4  # nothing was applied
+
+
+def test_speed_joint_ramps_and_stop_decelerates(w):
+    arm = w.devices().arm
+    v = np.array([0.4, 0.0, 0.0, 0.0, 0.0, -0.2])
+    arm.speed_joint(v, 2.0)
+    w.step(100)  # 0.1 s at 2 rad/s^2: leading joint at 0.2 rad/s
+    assert arm.read().dq_rad_s[0] == pytest.approx(0.2, abs=0.01)
+    w.step(400)
+    assert np.allclose(arm.read().dq_rad_s, v, atol=5e-3)
+    arm.stop(4.0)
+    steps = 0
+    while not arm.motion_done and steps < 2000:
+        w.step(1)
+        steps += 1
+    assert 0.08 < steps * 0.001 < 0.2  # 0.4 rad/s at 4 rad/s^2 = 0.1 s
+    q = arm.read().q_rad
+    w.step(200)
+    assert np.max(np.abs(arm.read().q_rad - q)) < 1e-4
+
+
+def test_speed_into_a_joint_limit_protective_stops(w):
+    arm = w.devices().arm
+    q = arm.read().q_rad
+    q[2] = 2.9  # elbow limit is +-pi
+    w.reset(q)
+    arm.speed_joint(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), 5.0)
+    w.step(1000)
+    s = arm.read()
+    assert s.safety_mode is SafetyMode.PROTECTIVE_STOP
+    assert s.q_rad[2] <= math.pi + 2e-3
+    with pytest.raises(SafetyStop):
+        arm.speed_joint(np.zeros(6))
+
+
+def test_commands_refused_unless_active_and_bad_values_rejected(world):
+    world.reset()
+    arm = world.devices().arm
+    if arm.lifecycle is Lifecycle.ACTIVE:
+        arm.deactivate()
+    assert arm.read().robot_mode is RobotMode.IDLE
+    q = arm.read().q_rad
+    for call in (lambda: arm.servo_joint(q), lambda: arm.move_joint(q), lambda: arm.speed_joint(np.zeros(6)),
+                 lambda: arm.stop()):
+        with pytest.raises(LifecycleError):
+            call()
+    arm.activate()
+    assert arm.read().robot_mode is RobotMode.RUNNING
+    bad = q.copy()
+    bad[2] = 3.5  # beyond the elbow limit
+    with pytest.raises(LimitViolation):
+        arm.servo_joint(bad)
+    with pytest.raises(LimitViolation):
+        arm.move_joint(np.full(6, np.nan))
+    with pytest.raises(LimitViolation):
+        arm.move_joint(q + 0.1, speed_rad_s=10.0)
+    with pytest.raises(LimitViolation):
+        arm.speed_joint(np.zeros(5))
+    with pytest.raises(LimitViolation):
+        arm.speed_joint(np.zeros(6), accel_rad_s2=0.0)
+    world.step(100)
+    assert np.max(np.abs(arm.read().q_rad - q)) < 1e-4
+
+
+def test_protective_stop_halts_blocks_and_unlocks(w):
+    arm = w.devices().arm
+    q0 = arm.read().q_rad
+    q1 = q0 + np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    arm.move_joint(q1, 1.0, 2.0)
+    w.step(700)  # moving at full speed
+    assert abs(arm.read().dq_rad_s[0]) > 0.9
+    arm.protective_stop("test: F/T limit")
+    w.step(300)  # 1 rad/s at 10 rad/s^2 stops in 0.1 s
+    s = arm.read()
+    assert s.safety_mode is SafetyMode.PROTECTIVE_STOP
+    assert np.max(np.abs(s.dq_rad_s)) < 1e-2
+    assert abs(s.q_rad[0] - q1[0]) > 0.2  # did not finish the move
+    q_stop = s.q_rad
+    w.step(500)
+    assert np.max(np.abs(arm.read().q_rad - q_stop)) < 1e-4
+    for call in (lambda: arm.move_joint(q1), lambda: arm.servo_joint(q1),
+                 lambda: arm.move_pose(arm.read().tcp_pose_b)):
+        with pytest.raises(SafetyStop):
+            call()
+    arm.reset_protective_stop()
+    assert arm.read().safety_mode is SafetyMode.NORMAL
+    arm.move_joint(q1, 1.0, 2.0)
+    w.step(1500)
+    assert np.max(np.abs(arm.read().q_rad - q1)) < 1e-3
+
+
+def test_reset_restores_arm_and_tools(w):
+    arm = w.devices().arm
+    home = np.asarray(w.config.q_home_rad)
+    before = w.object_poses_b()
+    arm.move_joint(home + 0.3, 1.0, 3.0)
+    T = before["tool_flange0"].copy()
+    T[:3, 3] += [0.02, -0.01, 0.0]
+    w.set_tool_pose(0, T)
+    w.step(800)
+    assert np.allclose(w.object_poses_b()["tool_flange0"], T, atol=1e-6)
+    assert np.max(np.abs(arm.read().q_rad - home)) > 0.1
+    w.reset()
+    s = arm.read()
+    assert np.allclose(s.q_rad, home, atol=1e-9)
+    assert np.allclose(s.dq_rad_s, 0.0)
+    assert not arm.is_moving
+    after = w.object_poses_b()
+    for k in ("tool_flange0", "hole0_1", "rack"):
+        assert np.allclose(after[k], before[k], atol=1e-6), k
+    w.step(300)
+    assert np.max(np.abs(arm.read().q_rad - home)) < 1e-4
+
+
+def test_arm_commands_from_another_thread_while_stepping(w):
+    arm = w.devices().arm
+    q0 = arm.read().q_rad
+    errors: list[BaseException] = []
+    stop = threading.Event()
+
+    def rtde_like() -> None:
+        try:
+            k = 0
+            while not stop.is_set():
+                arm.servo_joint(q0 + 0.05 * math.sin(k * 0.01))
+                arm.read()
+                k += 1
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    t = threading.Thread(target=rtde_like)
+    t.start()
+    for _ in range(200):
+        w.step(5)
+    stop.set()
+    t.join(5)
+    assert not errors
+
+
+# ----------------------------------------------------------------------------- F/T sensor
+
+
+def test_static_ft_reads_the_payload_weight_in_the_sensor_frame_and_zero_removes_it(w):
+    cfg = w.config
+    devs = w.devices()
+    ft, arm = devs.ft, devs.arm
+    if ft.lifecycle is Lifecycle.UNCONFIGURED:
+        ft.configure()
+    ft._bias = np.zeros(6)  # noqa: SLF001 - start unbiased
+    m = _payload_mass(cfg)
+    kin = w.kinematics
+    g = cfg.tool_geometry
+    # Payload centre of mass relative to the sensor frame (z along tool0): sensor half, flange, pegs.
+    flange_h = g.flange_offset_m - 2 * g.ft_offset_m
+    z_flange = g.flange_offset_m - g.ft_offset_m - flange_h / 2
+    z_peg = g.flange_offset_m - g.ft_offset_m + g.peg_length_m / 2
+    r_com = np.array([0.0, 0.0, (cfg.ft_body_mass_kg * g.ft_offset_m / 2 + cfg.flange_mass_kg * z_flange
+                                 + len(g.peg_positions_m) * cfg.peg_mass_kg * z_peg) / m])
+    q = arm.read().q_rad
+    for dq5 in (0.0, 0.9):  # tool pointing down, then tilted
+        q_test = q.copy()
+        q_test[4] += dq5
+        q_test[5] += 0.7 * dq5
+        w.reset(q_test)
+        w.step(300)
+        wr = ft.read()
+        assert wr.frame == "ft_sensor"
+        R = kin.fk(arm.read().q_rad, "ft_sensor")[:3, :3]
+        f_expected = R.T @ np.array([0.0, 0.0, -m * GRAVITY_M_S2])  # weight pulls on the sensor
+        assert np.linalg.norm(wr.force_n) == pytest.approx(m * GRAVITY_M_S2, rel=1e-3)
+        assert np.linalg.norm(wr.force_n - f_expected) < 0.01
+        assert np.linalg.norm(wr.torque_nm - np.cross(r_com, f_expected)) < 2e-3
+    ft.zero()
+    w.step(10)
+    assert np.linalg.norm(ft.read().as_array()) < 1e-3
+    # After zeroing, tilting back shows only the change of the gravity wrench.
+    w.reset(q)
+    w.step(300)
+    assert np.linalg.norm(ft.read().force_n) > 1.0
+
+
+class _PushUp:
+    """A contact model that pushes back along the flange z once the flange is below a plane."""
+
+    def __init__(self, z_plane_m: float, k_n_m: float) -> None:
+        self.z, self.k = z_plane_m, k_n_m
+        self.calls = 0
+        self.last_T: np.ndarray | None = None
+
+    def step(self, T_base_flange: np.ndarray, dt_s: float) -> np.ndarray:
+        self.calls += 1
+        self.last_T = T_base_flange.copy()
+        pen = max(0.0, self.z - T_base_flange[2, 3])
+        f_b = np.array([0.0, 0.0, -self.k * pen])  # the tool is pushed up, so it pushes the sensor down... in base
+        R = T_base_flange[:3, :3]
+        return np.concatenate([R.T @ f_b, np.zeros(3)])
+
+
+def test_contact_model_wrench_is_added_to_the_ft_reading(w):
+    devs = w.devices()
+    ft, arm = devs.ft, devs.arm
+    if ft.lifecycle is Lifecycle.UNCONFIGURED:
+        ft.configure()
+    w.step(200)
+    ft.zero()
+    T_fl = w.kinematics.fk(arm.read().q_rad, "flange")
+    model = _PushUp(T_fl[2, 3] - 0.01, 2000.0)
+    w.set_contact_model(model)
+    w.step(100)
+    assert model.calls == 100
+    assert np.allclose(model.last_T, w.kinematics.fk(arm.read().q_rad, "flange"), atol=1e-9)
+    assert np.linalg.norm(ft.read().force_n) < 1e-2  # above the plane: nothing
+    T_goal = arm.read().tcp_pose_b.matrix()
+    T_goal[2, 3] -= 0.02  # 1 cm below the plane
+    arm.move_pose(Pose.from_matrix(T_goal), 0.1, 1.0)
+    w.step(800)
+    f = ft.read().force_n
+    # Flange z points down: pressing 1 cm into a 2 kN/m plane reads +20 N along sensor z.
+    assert f[2] == pytest.approx(20.0, abs=0.5)
+    w.set_contact_model(None)
+    w.step(2)
+    assert np.linalg.norm(ft.read().force_n) < 0.5
+
+
+# ----------------------------------------------------------------------------- camera
+
+
+def _pixel_depth_on_plane(K, T_cam_plane: np.ndarray, u: int, v: int) -> float:
+    """Exact z (camera frame) of the ray through pixel (u, v) hitting the plane z=0 of T_cam_plane."""
+    d = np.array([(u - K.cx) / K.fx, (v - K.cy) / K.fy, 1.0])
+    n = T_cam_plane[:3, 2]
+    p0 = T_cam_plane[:3, 3]
+    return float(n @ p0 / (n @ d))
+
+
+def test_camera_sees_the_rack_with_exact_depth(world):
+    world.reset()
+    cam = world.devices().camera
+    assert cam is not None
+    if cam.lifecycle is Lifecycle.UNCONFIGURED:
+        cam.configure()
+    K = cam.intrinsics
+    assert (K.width, K.height) == (640, 480)
+    assert 2 * math.degrees(math.atan(K.width / 2 / K.fx)) == pytest.approx(69.0, abs=0.1)
+    frame, boxes = cam.read_labelled()
+    assert frame.frame == "camera_color_optical" and frame.stamp_s == world.clock.now_s()
+    assert frame.depth_m.dtype == np.float32 and frame.color_rgb.shape == (480, 640, 3)
+    poses = world.object_poses_b()
+    T_cam_b = np.linalg.inv(world.camera_pose_b)
+    T_top = poses["tool_flange1"]  # top face, z down into the flange (plane z = 0)
+    # A point on the flange top between the holes.
+    p = T_top @ np.array([-0.03, 0.0, 0.0, 1.0])
+    u, v, z = world.project_points(p[:3])[0]
+    ui, vi = int(round(u)), int(round(v))
+    expected = _pixel_depth_on_plane(K, T_cam_b @ T_top, ui, vi)
+    assert 0.6 < expected < 1.6
+    assert frame.depth_m[vi, ui] == pytest.approx(expected, abs=2e-4)
+    # Colour there is the flange's orange.
+    r, g, b = frame.color_rgb[vi, ui].astype(int)
+    assert r > 150 and 50 < g < 160 and b < 60
+    labels = {b.label for b in boxes}
+    assert labels == {"flange", "peg", "hole", "rack"}
+    # Each visible hole's box contains the projection of its centre.
+    for bx in boxes:
+        if bx.label == "hole":
+            hu, hv, _ = world.project_points(poses[bx.name][:3, 3])[0]
+            assert bx.x0 - 1 <= hu <= bx.x1 + 1 and bx.y0 - 1 <= hv <= bx.y1 + 1, bx
+    n_holes = sum(1 for b in boxes if b.label == "hole")
+    assert n_holes == 3 * len(world.config.tools)
+    assert frame.sequence + 1 == cam.read().sequence
+
+
+def test_camera_noise_and_holes_at_320x240():
+    cfg = SimWorldConfig(camera_width_px=320, camera_height_px=240, depth_noise_z2_1_m=0.004,
+                         depth_hole_fraction=0.1, seed=7)
+    with SimWorld(cfg) as w:
+        cam = w.devices().camera
+        cam.configure()
+        K = cam.intrinsics
+        assert (K.width, K.height) == (320, 240)
+        _, clean, _ = w.render(320, 240)
+        f = cam.read()
+        valid = clean > 0
+        holes = valid & (f.depth_m == 0)
+        assert holes.sum() / valid.sum() == pytest.approx(0.1, abs=0.02)
+        both = valid & (f.depth_m > 0) & (clean > 0.6) & (clean < 1.2)
+        err = (f.depth_m[both] - clean[both]) / (clean[both] ** 2)
+        assert np.std(err) == pytest.approx(0.004, rel=0.15)
+        assert abs(np.mean(err)) < 5e-4
+    with pytest.raises(NotConnectedError):
+        w.step()
+    w.close()  # idempotent
