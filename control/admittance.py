@@ -40,8 +40,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from pdlor.control._fast import all_finite, rotvec_to_matrix
 from pdlor.errors import ConfigError, LimitViolation
-from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pdlor.geometry import matrix_to_rotvec
 
 Vec6 = tuple[float, float, float, float, float, float]
 
@@ -290,7 +291,7 @@ class AdmittanceController:
         pose T_base_ctrl (4x4).
         """
         w = np.asarray(wrench_ctrl, dtype=np.float64)
-        if w.shape != (6,) or not (dt_s > 0.0) or not np.all(np.isfinite(w)):
+        if w.shape != (6,) or not (dt_s > 0.0) or not all_finite(w):
             return self.command()
         if self._coef is None or dt_s != self._coef_dt:
             self._coef = discretize_msd(self._m, self._k, self._b, dt_s)
@@ -302,7 +303,7 @@ class AdmittanceController:
         # clamp the offset; stop the outward motion of a clamped axis
         lim = self._lim
         over = np.abs(x_new) > lim
-        if np.any(over):
+        if over.any():
             x_new = np.clip(x_new, -lim, lim)
             outward = over & (v_new * x_new > 0.0)
             v_new[outward] = 0.0

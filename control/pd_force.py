@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.errors import ConfigError
 
@@ -120,7 +121,7 @@ class PdForceController:
     def update(self, wrench_ctrl: np.ndarray, dt_s: float) -> np.ndarray:
         """One period; returns the commanded pose T_base_ctrl (4x4). Bad input holds."""
         w = np.asarray(wrench_ctrl, dtype=np.float64)
-        if w.shape != (6,) or not (dt_s > 0.0) or not np.all(np.isfinite(w)):
+        if w.shape != (6,) or not (dt_s > 0.0) or not all_finite(w):
             return self._adm.command()
         if self.cfg.wrench_axes == "base":
             Rt = self._adm.command()[:3, :3].T

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
+from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.pd_force import PdForceConfig, PdForceController
 from pdlor.control.safety import SafetyConfig, SafetySupervisor, SafetyVerdict
@@ -318,7 +319,7 @@ class ControlPipeline:
         ``wrench_ft``: the raw sensor Wrench (or a (6,) array) in the ft_sensor frame."""
         dt = self.cfg.control_dt_s
         q_meas = np.asarray(getattr(arm_state, "q_rad", np.full(6, np.nan)), dtype=np.float64)
-        state_ok = q_meas.shape == (6,) and bool(np.all(np.isfinite(q_meas)))
+        state_ok = q_meas.shape == (6,) and all_finite(q_meas)
         if not self._initialized:
             if not state_ok:
                 v = self.safety.check(arm_state, None, now_s)
@@ -330,7 +331,7 @@ class ControlPipeline:
         except (TypeError, ValueError):
             w_raw = np.full(6, np.nan)
         w_raw = np.asarray(w_raw, dtype=np.float64)
-        w_ok = w_raw.shape == (6,) and bool(np.all(np.isfinite(w_raw)))
+        w_ok = w_raw.shape == (6,) and all_finite(w_raw)
         w_ctrl = None
         if state_ok and w_ok:
             R_base_ft = self.kin.fk(q_meas, "ft_sensor")[:3, :3]

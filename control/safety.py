@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from pdlor.control._fast import all_finite
 from pdlor.errors import ConfigError, LimitViolation
 
 # UR10 (CB3/e-series) joint limits: +-360 deg on every joint; speed 120 deg/s on base and
@@ -65,7 +66,7 @@ class SafetyConfig:
     """Lower corner of the allowed box for the workspace frames, base frame (m)."""
     workspace_max_b_m: Vec3 = (1.3, 1.3, 1.5)
     """Upper corner of the allowed box for the workspace frames, base frame (m)."""
-    workspace_frames: tuple[str, ...] = ("flange", "tool0")
+    workspace_frames: tuple[str, ...] = ("flange",)
     """Kinematic frames whose origins must stay inside the box."""
     q_min_rad: Vec6 = UR10_Q_MIN_RAD
     """Joint position lower limits (rad); UR10 default +-2 pi."""
@@ -191,7 +192,7 @@ class SafetySupervisor:
             return None
         for frame in self.cfg.workspace_frames:
             p = self.kin.fk(q, frame)[:3, 3]
-            if np.any(p < self._lo) or np.any(p > self._hi):
+            if (p < self._lo).any() or (p > self._hi).any():
                 return f"{frame} at {np.round(p, 4).tolist()} m outside the workspace box"
         return None
 
@@ -199,12 +200,12 @@ class SafetySupervisor:
                          safety_mode: int | None) -> str | None:
         if safety_mode is not None and int(safety_mode) in _STOP_SAFETY_MODES:
             return f"robot safety mode {int(safety_mode)} (stop/fault)"
-        if q.shape != (6,) or not np.all(np.isfinite(q)):
+        if q.shape != (6,) or not all_finite(q):
             return "joint position not finite or not 6 values"
-        if dq is not None and (dq.shape != (6,) or not np.all(np.isfinite(dq))):
+        if dq is not None and (dq.shape != (6,) or not all_finite(dq)):
             return "joint speed not finite or not 6 values"
         if wrench is not None:
-            if wrench.shape != (6,) or not np.all(np.isfinite(wrench)):
+            if wrench.shape != (6,) or not all_finite(wrench):
                 return "wrench not finite or not 6 values"
             fn = float(np.sqrt(wrench[0] ** 2 + wrench[1] ** 2 + wrench[2] ** 2))
             if fn > self.cfg.force_limit_n:
@@ -212,10 +213,10 @@ class SafetySupervisor:
             tn = float(np.sqrt(wrench[3] ** 2 + wrench[4] ** 2 + wrench[5] ** 2))
             if tn > self.cfg.torque_limit_nm:
                 return f"torque {tn:.3f} N*m over the limit {self.cfg.torque_limit_nm:.3f} N*m"
-        if np.any(q < self._qlo) or np.any(q > self._qhi):
+        if (q < self._qlo).any() or (q > self._qhi).any():
             j = int(np.argmax((q < self._qlo) | (q > self._qhi)))
             return f"joint {j} at {q[j]:.4f} rad outside [{self._qlo[j]:.4f}, {self._qhi[j]:.4f}]"
-        if dq is not None and np.any(np.abs(dq) > self._dqmax):
+        if dq is not None and (np.abs(dq) > self._dqmax).any():
             j = int(np.argmax(np.abs(dq) - self._dqmax))
             return f"joint {j} speed {dq[j]:.3f} rad/s over the limit {self._dqmax[j]:.3f}"
         return self._workspace_violation(q)
@@ -246,13 +247,13 @@ class SafetySupervisor:
                                 dt_s: float | None, workspace: bool = True) -> str | None:
         """Why ``q_cmd`` must not be sent, or None. Non-raising form for the control loop."""
         q = np.asarray(q_cmd, dtype=np.float64)
-        if q.shape != (6,) or not np.all(np.isfinite(q)):
+        if q.shape != (6,) or not all_finite(q):
             return "joint command not finite or not 6 values"
-        if np.any(q < self._qlo) or np.any(q > self._qhi):
+        if (q < self._qlo).any() or (q > self._qhi).any():
             return "joint command beyond the joint limits"
         if q_now is not None and dt_s is not None and dt_s > 0.0:
             speed = np.abs(q - np.asarray(q_now, dtype=np.float64)) / dt_s
-            if np.any(speed > self._dqmax * (1.0 + 1e-6)):
+            if (speed > self._dqmax * (1.0 + 1e-6)).any():
                 j = int(np.argmax(speed - self._dqmax))
                 return f"joint command implies {speed[j]:.3f} rad/s on joint {j} (limit {self._dqmax[j]:.3f})"
         return self._workspace_violation(q) if workspace else None

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pdlor.control._fast import all_finite
 from pdlor.errors import ConfigError, LimitViolation
 from ruckig import (
     ControlInterface,
@@ -151,7 +152,7 @@ class JointSmoother:
         if not self.initialized:
             raise LimitViolation("JointSmoother.update before reset()")
         tgt = np.asarray(q_target_rad, dtype=np.float64)
-        if tgt.shape != (6,) or not np.all(np.isfinite(tgt)):
+        if tgt.shape != (6,) or not all_finite(tgt):
             self._prev_target = None
             return self.stop_update()
         inp = self._inp
@@ -194,14 +195,14 @@ class JointSmoother:
         if not self.initialized:
             raise LimitViolation("JointSmoother.track before reset()")
         tgt = np.asarray(q_target_rad, dtype=np.float64)
-        if tgt.shape != (6,) or not np.all(np.isfinite(tgt)):
+        if tgt.shape != (6,) or not all_finite(tgt):
             self._prev_target = None
             return self.stop_update()
         dt = self.cfg.dt_s
         vmax, amax = self._vmax, self._amax
         v_land = (tgt - self._q) / dt
         dv = v_land - self._dq
-        if np.all(np.abs(v_land) <= vmax) and np.all(np.abs(dv) <= amax * dt):
+        if (np.abs(v_land) <= vmax).all() and (np.abs(dv) <= amax * dt).all():
             v_new = v_land
             self.last_result = Result.Working
         else:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from pdlor.control._fast import all_finite, cross3
 from pdlor.errors import ConfigError
 from pdlor.geometry import rotvec_to_matrix
 
@@ -90,7 +91,7 @@ class WrenchProcessor:
     def gravity_ft(self, R_base_ft: np.ndarray) -> np.ndarray:
         """The payload's gravity wrench in the sensor frame, [N; N*m]."""
         f = self._m * (np.asarray(R_base_ft).T @ self._g_b)
-        return np.concatenate([f, np.cross(self._com, f)])
+        return np.concatenate([f, cross3(self._com, f)])
 
     def zero(self, wrench_ft: np.ndarray, R_base_ft: np.ndarray) -> None:
         """Take the bias from a reading with no external contact: bias = raw - gravity."""
@@ -113,12 +114,12 @@ class WrenchProcessor:
         returns the last output unchanged (the caller's safety check sees the NaN)."""
         w = np.asarray(wrench_ft, dtype=np.float64)
         R = np.asarray(R_base_ft, dtype=np.float64)
-        if w.shape != (6,) or not np.all(np.isfinite(w)) or not np.all(np.isfinite(R)):
+        if w.shape != (6,) or not all_finite(w) or not all_finite(R):
             return self._out.copy()
         ext = w - self.bias_ft - self.gravity_ft(R)
         self._ext_ft[:] = ext
         f = ext[:3]
-        tau = ext[3:] - np.cross(self._r, f)
+        tau = ext[3:] - cross3(self._r, f)
         if self._base:
             out = np.concatenate([R @ f, R @ tau])
         else:

@@ -1,0 +1,99 @@
+"""Cost of one control tick (ADMITTANCE mode): wrench processing + safety + admittance + IK +
+stream tracking, through ControlPipeline.tick, plus each stage alone.
+
+    .venv/bin/python bench/bench_control_tick.py [--ticks 5000]
+
+The arm follows the command exactly; a slowly varying contact wrench keeps the admittance
+and IK busy (the IK is warm-started, as in the loop). Prints p50/p99/max in microseconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+from pdlor.control.admittance import AdmittanceController
+from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig
+from pdlor.control.safety import SafetySupervisor
+from pdlor.control.smoothing import JointSmoother
+from pdlor.control.wrench import WrenchProcessor
+from pdlor.drivers.base import ArmState, Wrench
+from pdlor.geometry import Pose
+from pdlor.kinematics import UR10Kinematics
+
+Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+DT = 0.002
+
+
+def _stats(name: str, us: np.ndarray) -> None:
+    print(f"{name:<34} p50 {np.percentile(us, 50):7.1f} us   p99 {np.percentile(us, 99):7.1f} us   "
+          f"max {us.max():8.1f} us   (n={len(us)})")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--ticks", type=int, default=5000)
+    args = ap.parse_args()
+    n = max(args.ticks, 5000)
+    kin = UR10Kinematics()
+    pipe = ControlPipeline(PipelineConfig(), kin)
+    q, dq = Q0.copy(), np.zeros(6)
+    st = ArmState(0.0, q, dq, Pose.identity())
+    pipe.tick(st, Wrench(0.0, np.zeros(3), np.zeros(3)), 0.0)
+    pipe.select(ControlMode.ADMITTANCE)
+    t = np.arange(n + 200) * DT
+    f = np.stack([5 * np.sin(2 * np.pi * 0.5 * t), 4 * np.cos(2 * np.pi * 0.3 * t), -10 + 3 * np.sin(t),
+                  0.1 * np.sin(t), 0.05 * np.cos(t), 0.02 * np.sin(2 * t)], axis=1)
+    us = np.empty(n)
+    statuses: dict[str, int] = {}
+    for k in range(n + 200):
+        st = ArmState(t[k], q, dq, Pose.identity())
+        w = Wrench(t[k], f[k, :3], f[k, 3:])
+        pipe.feed_watchdog(t[k])
+        t0 = time.perf_counter_ns()
+        out = pipe.tick(st, w, t[k])
+        t1 = time.perf_counter_ns()
+        q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
+        if k >= 200:
+            us[k - 200] = (t1 - t0) / 1e3
+            key = out.status.split(":")[0]
+            statuses[key] = statuses.get(key, 0) + 1
+    print(f"pdlor control tick bench: {n} ticks, ADMITTANCE mode, dt {DT * 1e3:.0f} ms, "
+          f"{os.cpu_count()} CPUs visible, statuses {statuses}")
+    _stats("ControlPipeline.tick (all stages)", us)
+
+    # stages alone, same inputs
+    wp = WrenchProcessor()
+    R = kin.fk(Q0, "ft_sensor")[:3, :3]
+    adm = AdmittanceController()
+    adm.reset(kin.fk(Q0, "flange"))
+    sup = SafetySupervisor(pipe.cfg.safety, kin)
+    sm = JointSmoother()
+    sm.reset(Q0)
+    stage = {k: np.empty(n) for k in ("fk ft_sensor + wrench.process", "safety.check", "admittance.update",
+                                       "ik (warm start)", "smoother.track")}
+    qk = Q0.copy()
+    for k in range(n):
+        a = time.perf_counter_ns()
+        R = kin.fk(qk, "ft_sensor")[:3, :3]
+        wp.process(f[k], R, DT)
+        b = time.perf_counter_ns()
+        sup.check(st, f[k], t[k])
+        c = time.perf_counter_ns()
+        T = adm.update(f[k], DT)
+        d = time.perf_counter_ns()
+        ik = kin.ik(T, qk, "flange", tol_m=1e-6, tol_rad=1e-5, max_iter=30)
+        e = time.perf_counter_ns()
+        sm.track(ik.q_rad)
+        g = time.perf_counter_ns()
+        qk = ik.q_rad
+        for name, v in zip(stage, (b - a, c - b, d - c, e - d, g - e), strict=True):
+            stage[name][k] = v / 1e3
+    for name, v in stage.items():
+        _stats("  " + name, v)
+
+
+if __name__ == "__main__":
+    main()

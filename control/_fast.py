@@ -1,0 +1,38 @@
+"""Small-vector helpers for the 500 Hz path: numpy's generic wrappers (np.all, np.cross,
+np.linalg.norm) cost microseconds each on 3- and 6-vectors, which adds up in one tick."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """True when every element is finite (conservative: magnitudes beyond 1e154 also count
+    as non-finite, since their square overflows)."""
+    flat = a.ravel()
+    return math.isfinite(float(flat.dot(flat)))
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula (same result as pdlor.geometry.rotvec_to_matrix), scalar arithmetic."""
+    x, y, z = float(rv[0]), float(rv[1]), float(rv[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-24:
+        return np.eye(3)
+    th = math.sqrt(th2)
+    s = math.sin(th) / th
+    c = (1.0 - math.cos(th)) / th2
+    return np.array([
+        [1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y],
+        [c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x],
+        [c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)],
+    ])
