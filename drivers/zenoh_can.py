@@ -87,7 +87,8 @@ class ZenohCanBus(BusABC):
     :param rx_queue_size: frames buffered for :meth:`recv`; the oldest are dropped beyond it
         (counted in :attr:`rx_dropped`).
     :param wait_for_peer_s: block up to this long in ``__init__`` until another bus on the
-        channel is reachable (0: don't wait). Raises CanInitializationError on expiry.
+        channel is reachable in another session (0: don't wait; with a shared ``session`` a
+        bus in the same session counts). Raises CanInitializationError on expiry.
     :param shared_memory: Zenoh shared-memory transport (loopback only).
     """
 
@@ -121,9 +122,12 @@ class ZenohCanBus(BusABC):
         try:
             self._session = session if session is not None else zenoh.open(
                 zenoh_config(list(listen), list(connect), shared_memory=shared_memory))
+            # With its own session a bus publishes to remote sessions only, so the publisher's
+            # matching status means "a peer is there" (its own subscriber would match otherwise).
+            dest = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
             self._pub = self._session.declare_publisher(
                 self._key, congestion_control=zenoh.CongestionControl.BLOCK,
-                priority=zenoh.Priority.REAL_TIME, express=True)
+                priority=zenoh.Priority.REAL_TIME, express=True, allowed_destination=dest)
             self._sub = self._session.declare_subscriber(self._key, self._on_sample)
         except Exception as e:  # zenoh raises its own ZError
             self._close_transport()
@@ -149,8 +153,12 @@ class ZenohCanBus(BusABC):
             self.rx_malformed += 1
             return
         if sender == self._sender:
-            if not self._receive_own:
-                return
+            if not self._receive_own or self._own_session:
+                return  # (with an own session, own frames are looped back in send)
+        self._enqueue(msg, own=sender == self._sender)
+
+    def _enqueue(self, msg: Message, own: bool) -> None:
+        if own:
             msg.is_rx = False
         with self._cond:
             if len(self._rx) >= self._rx_max:
@@ -176,10 +184,13 @@ class ZenohCanBus(BusABC):
     def send(self, msg: Message, timeout: float | None = None) -> None:
         if self._closed:
             raise CanOperationError("pdlor_zenoh: bus is shut down")
+        buf = encode_frame(msg, self._sender)
         try:
-            self._pub.put(encode_frame(msg, self._sender))
+            self._pub.put(buf)
         except Exception as e:
             raise CanOperationError(f"pdlor_zenoh: send failed: {e}") from e
+        if self._receive_own and self._own_session:
+            self._enqueue(decode_frame(buf, self._zchannel)[1], own=True)
 
     @property
     def peer_connected(self) -> bool:

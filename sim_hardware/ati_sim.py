@@ -361,6 +361,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--firmware", default="3.8.1", help="MAJOR.MINOR.BUILD (default 3.8.1)")
     p.add_argument("--serial", default="FT45123")
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration matrix and offsets")
+    p.add_argument("--gauge-offset", type=float, nargs=6, default=None, metavar="C",
+                   help="no-load gauge offsets in counts (default: seeded random, ~250 counts)")
     p.add_argument("--noise-counts", type=float, default=0.0, help="gauge noise std (counts)")
     p.add_argument("--wrench", type=float, nargs=6, default=[0.0] * 6, metavar=("FX", "FY", "FZ", "TX", "TY", "TZ"),
                    help="constant wrench in N, N*m (frame ft_sensor)")
@@ -386,7 +388,8 @@ def main(argv: list[str]) -> int:
     try:
         sim = SimAtiNetCanOem(bus, source, calibrations={0: SimCalibration.mini45_like(a.seed)},
                               serial=a.serial, firmware=(major, minor, build), base_id=a.base_id,
-                              noise_counts_std=a.noise_counts, seed=a.seed)
+                              gauge_offset_counts=a.gauge_offset, noise_counts_std=a.noise_counts,
+                              seed=a.seed)
         with sim:
             print(json.dumps({"ready": True, "interface": a.interface, "channel": a.channel,
                               "base_id": a.base_id}), flush=True)

@@ -1,0 +1,133 @@
+"""The ``pdlor_zenoh`` python-can interface over real Zenoh on loopback, and the ATI driver
+polling ``pdlor sim ati`` running in another process through it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+from pdlor.drivers.ati_can import AtiCanConfig, AtiCanForceTorque
+from pdlor.drivers.zenoh_can import ZenohCanBus, decode_frame, encode_frame
+from pdlor.errors import DeviceTimeoutError
+
+pytestmark = pytest.mark.hil
+
+WRENCH = [3.0, -4.0, 25.0, 0.2, -0.1, 0.05]
+
+
+def test_frame_encoding_roundtrip_all_flags():
+    m = can.Message(arbitration_id=0x1ABCDEF0, is_extended_id=True, is_fd=True, bitrate_switch=True,
+                    error_state_indicator=True, data=bytes(range(12)), timestamp=12.5)
+    sender, back = decode_frame(encode_frame(m, b"ABCDEFGH", timestamp=12.5))
+    assert sender == b"ABCDEFGH"
+    assert back.equals(m, timestamp_delta=0.0) and back.is_rx
+    r = can.Message(arbitration_id=0x205, is_extended_id=False, is_remote_frame=True, dlc=4)
+    _, back = decode_frame(encode_frame(r, bytes(8)))
+    assert back.is_remote_frame and back.dlc == 4 and not back.is_extended_id
+    with pytest.raises(ValueError):
+        decode_frame(b"\x01\x00")
+    with pytest.raises(ValueError):
+        decode_frame(b"\x09" + encode_frame(r, bytes(8))[1:])
+
+
+def test_two_buses_exchange_frames_and_drop_their_own(tcp_port):
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    ch = uuid.uuid4().hex
+    a = can.Bus(interface="pdlor_zenoh", channel=ch, listen=[ep], ignore_config=True)
+    b = can.Bus(interface="pdlor_zenoh", channel=ch, connect=[ep], wait_for_peer_s=10.0, ignore_config=True)
+    try:
+        assert isinstance(a, ZenohCanBus)
+        for i in range(50):
+            a.send(can.Message(arbitration_id=0x200 + (i % 16), data=bytes([i]), is_extended_id=False))
+        got = [b.recv(5.0) for _ in range(50)]
+        assert [m.data[0] for m in got] == list(range(50))  # reliable and ordered
+        assert all(m.is_rx and m.channel == ch for m in got)
+        assert a.recv(0.1) is None  # its own frames did not come back
+        b.send(can.Message(arbitration_id=0x7FF, data=b"\x01\x02", is_extended_id=False))
+        m = a.recv(5.0)
+        assert m.arbitration_id == 0x7FF and bytes(m.data) == b"\x01\x02"
+    finally:
+        b.shutdown()
+        b.shutdown()  # idempotent
+        a.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.send(can.Message(arbitration_id=1))
+
+
+def test_wait_for_peer_times_out_with_clear_error(tcp_port):
+    with pytest.raises(can.CanInitializationError, match="no peer"):
+        ZenohCanBus(uuid.uuid4().hex, connect=[f"tcp/127.0.0.1:{tcp_port}"], wait_for_peer_s=0.3)
+
+
+@pytest.fixture
+def sim_process(tcp_port):
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    channel = uuid.uuid4().hex
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pdlor.cli", "sim", "ati", "--interface", "pdlor_zenoh", "--channel", channel,
+         "--listen", ep, "--serial", "HIL0042", "--gauge-offset", "0", "0", "0", "0", "0", "0",
+         "--wrench", *map(str, WRENCH)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert json.loads(line)["ready"], line
+        yield proc, ep, channel
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        proc.communicate(timeout=10)
+
+
+@pytest.mark.slow
+def test_driver_polls_simulated_sensor_in_another_process(sim_process):
+    proc, ep, channel = sim_process
+    cfg = AtiCanConfig(interface="pdlor_zenoh", channel=channel,
+                       bus_options={"connect": [ep], "wait_for_peer_s": 10.0, "ignore_config": True},
+                       read_timeout_s=0.25, startup_step_timeout_s=1.0)
+    d = AtiCanForceTorque(cfg)
+    d.configure()
+    try:
+        assert d.calibration.serial == "HIL0042"
+        tol = np.abs(d.matrix_si).sum(axis=1)  # one gauge count
+        for _ in range(200):
+            w = d.read()
+            assert np.all(np.abs(w.as_array() - WRENCH) <= tol)
+        assert d.timeouts == 0 and d.frames_wrong_length == 0
+        proc.terminate()
+        proc.wait(timeout=10)
+        with pytest.raises(DeviceTimeoutError):
+            for _ in range(10):  # the sensor process is gone: the next poll times out
+                d.read()
+                time.sleep(0.01)
+    finally:
+        d.shutdown()
+    out = proc.stdout.read()
+    assert json.loads(out.strip().splitlines()[-1])["polls"] >= 200
+
+
+def test_receive_own_messages_and_shared_session(tcp_port):
+    from pdlor.transport import open_session
+
+    ch = uuid.uuid4().hex
+    own = ZenohCanBus(ch, listen=[f"tcp/127.0.0.1:{tcp_port}"], receive_own_messages=True)
+    sess = open_session()
+    x = ZenohCanBus(ch, session=sess)
+    y = ZenohCanBus(ch, session=sess)
+    try:
+        own.send(can.Message(arbitration_id=0x206, data=b"\x03", is_extended_id=False))
+        m = own.recv(2.0)
+        assert m is not None and not m.is_rx and bytes(m.data) == b"\x03"
+        x.send(can.Message(arbitration_id=0x10, data=b"\x07", is_extended_id=False))
+        m = y.recv(5.0)  # two buses on one session still see each other
+        assert m is not None and bytes(m.data) == b"\x07"
+        assert x.recv(0.1) is None
+    finally:
+        for b in (own, x, y):
+            b.shutdown()
+        sess.close()
