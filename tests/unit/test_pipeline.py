@@ -202,3 +202,19 @@ def test_nan_state_or_wrench_never_crashes(pipe) -> None:
     st = ArmState(0.0, np.full(6, np.nan), np.zeros(6), Pose.identity())
     out = pipe.tick(st, Wrench(0.0, np.zeros(3), np.zeros(3)), 1.0)
     assert out.verdict.protective_stop and np.all(np.isfinite(out.q_cmd_rad))
+
+
+def test_example_config_loads_and_typos_are_rejected(ur10, tmp_path) -> None:
+    from pathlib import Path
+
+    from pdlor.config import load_toml
+    from pdlor.errors import ConfigError
+
+    path = Path(__file__).resolve().parents[2] / "configs" / "control.toml"
+    cfg = load_toml(PipelineConfig, path, "control")
+    assert cfg.admittance.k_max == (5000.0, 5000.0, 5000.0, 100.0, 100.0, 100.0)
+    ControlPipeline(cfg, ur10)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[control.admittance]\nk_maxx = [1.0]\n")
+    with pytest.raises(ConfigError, match="k_maxx"):
+        load_toml(PipelineConfig, bad, "control")
