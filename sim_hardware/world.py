@@ -49,6 +49,7 @@ from pdlor.clock import SteppedClock
 from pdlor.errors import ConfigError, LimitViolation, NotConnectedError
 from pdlor.geometry import matrix_to_quat, quat_to_matrix
 from pdlor.kinematics import JOINT_NAMES, ToolGeometry, UR10Kinematics, resolved_urdf_path
+from pdlor.sim_hardware.meshes import Mesh, cylinder, flange_with_holes, write_obj
 
 if TYPE_CHECKING:
     from pdlor.drivers.base import DeviceSet
@@ -259,12 +260,15 @@ def _tool_urdf(cfg: SimWorldConfig) -> str:
     rf = cfg.flange_radius_m
     rp = cfg.peg_diameter_m / 2.0
     L = g.peg_length_m
+    sensor_mesh = write_obj(cylinder(sensor_r, -g.ft_offset_m, g.ft_offset_m), "ft_sensor")
+    flange_mesh = write_obj(cylinder(rf, -flange_h, 0.0, 64), "end_flange")
+    peg_mesh = write_obj(cylinder(rp, -L, 0.0, 32), "peg")
     # Link frames: ft_sensor at the measurement plane; end_flange at the peg face; pegs at tips.
     s = f"""
   <link name="ft_sensor">
     <inertial><origin xyz="0 0 {g.ft_offset_m / 2:.9g}"/><mass value="{cfg.ft_body_mass_kg:.9g}"/>
       {cyl_inertia(cfg.ft_body_mass_kg, sensor_r, g.ft_offset_m)}</inertial>
-    <visual><origin xyz="0 0 0"/><geometry><cylinder radius="{sensor_r}" length="{sensor_h:.9g}"/></geometry>
+    <visual><origin xyz="0 0 0"/><geometry><mesh filename="{sensor_mesh}"/></geometry>
       <material name="pdlor_sensor"><color rgba="{rgba('sensor')}"/></material></visual>
   </link>
   <joint name="ft_sensor_joint" type="fixed">
@@ -273,7 +277,7 @@ def _tool_urdf(cfg: SimWorldConfig) -> str:
   <link name="end_flange">
     <inertial><origin xyz="0 0 {-flange_h / 2:.9g}"/><mass value="{cfg.flange_mass_kg:.9g}"/>
       {cyl_inertia(cfg.flange_mass_kg, rf, flange_h)}</inertial>
-    <visual><origin xyz="0 0 {-flange_h / 2:.9g}"/><geometry><cylinder radius="{rf}" length="{flange_h:.9g}"/></geometry>
+    <visual><origin xyz="0 0 0"/><geometry><mesh filename="{flange_mesh}"/></geometry>
       <material name="pdlor_flange"><color rgba="{rgba('flange')}"/></material></visual>
     <collision><origin xyz="0 0 {-flange_h / 2:.9g}"/><geometry><cylinder radius="{rf}" length="{flange_h:.9g}"/></geometry></collision>
   </link>
@@ -287,7 +291,7 @@ def _tool_urdf(cfg: SimWorldConfig) -> str:
   <link name="peg{i}">
     <inertial><origin xyz="0 0 {-L / 2:.9g}"/><mass value="{cfg.peg_mass_kg:.9g}"/>
       {cyl_inertia(cfg.peg_mass_kg, rp, L)}</inertial>
-    <visual><origin xyz="0 0 {-L / 2:.9g}"/><geometry><cylinder radius="{rp:.9g}" length="{L:.9g}"/></geometry>
+    <visual><origin xyz="0 0 0"/><geometry><mesh filename="{peg_mesh}"/></geometry>
       <material name="pdlor_peg"><color rgba="{rgba('peg')}"/></material></visual>
     <collision><origin xyz="0 0 {-L / 2:.9g}"/><geometry><cylinder radius="{rp:.9g}" length="{L:.9g}"/></geometry></collision>
   </link>
@@ -451,36 +455,41 @@ class SimWorld:
         for li in range(-1, n):
             self._labels[(self.rack_id, li)] = ("rack", "rack")
 
-        # Tool flanges: a cylinder (base) with one thin dark disc per hole (links), so each hole
-        # is its own segmentation instance. Tool frame: centre of the top face, z pointing down
-        # into the flange (the insertion direction, like tool0 z when inserting).
+        # Tool flanges: generated meshes with real blind holes. The body (base of the multibody)
+        # and each hole's wall+bottom (one link each, no collision of its own) are separate
+        # visuals so that every hole is its own segmentation instance. Collision: the same
+        # surfaces as one concave triangle mesh (static body), so pegs can enter the holes.
+        # Tool frame: centre of the top face, z pointing down into the flange (the insertion
+        # direction, like tool0 z when inserting).
         self.tool_ids: list[int] = []
         self._T_rack_tool0: list[np.ndarray] = []
         th = cfg.tool_flange_thickness_m
-        rf = cfg.flange_radius_m
-        rh = cfg.hole_diameter_m / 2.0
-        disc_h = 0.0006
         g = cfg.tool_geometry
+        body_mesh, hole_meshes = flange_with_holes(cfg.flange_radius_m, th, list(g.peg_positions_m),
+                                                   cfg.hole_diameter_m / 2.0, cfg.hole_depth_m)
+        solid = Mesh()
+        solid.extend(body_mesh)
+        for hm in hole_meshes:
+            solid.extend(hm)
+        body_obj = str(write_obj(body_mesh, "tool_flange"))
+        hole_objs = [str(write_obj(hm, f"tool_hole{j}")) for j, hm in enumerate(hole_meshes)]
+        solid_obj = str(write_obj(solid, "tool_flange_collision"))
         flip = rpy_matrix((0, 0, 0), (math.pi, 0.0, 0.0))  # z down
+        k = len(hole_objs)
         for i, tp in enumerate(cfg.tools):
             T_rack_tool = rpy_matrix((tp.x_m, tp.y_m, th), (0, 0, tp.yaw_rad)) @ flip
             self._T_rack_tool0.append(T_rack_tool)
-            # In the tool frame z points down: the body spans z in [0, th].
-            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=rf, height=th, collisionFramePosition=[0, 0, th / 2],
+            col = pb.createCollisionShape(pb.GEOM_MESH, fileName=solid_obj, flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
                                           physicsClientId=cid)
-            vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=rf, length=th, visualFramePosition=[0, 0, th / 2],
-                                       rgbaColor=c["flange"], physicsClientId=cid)
-            hv = [pb.createVisualShape(pb.GEOM_CYLINDER, radius=rh, length=disc_h, rgbaColor=c["hole"],
-                                       physicsClientId=cid) for _ in g.peg_positions_m]
-            k = len(hv)
-            # Disc centred slightly above the top face (-z in the tool frame) so it is drawn.
-            hole_pos = [[x, y, -disc_h / 2 + 0.0001] for (x, y) in g.peg_positions_m]
+            vis = pb.createVisualShape(pb.GEOM_MESH, fileName=body_obj, rgbaColor=c["flange"], physicsClientId=cid)
+            hv = [pb.createVisualShape(pb.GEOM_MESH, fileName=f, rgbaColor=c["hole"], physicsClientId=cid)
+                  for f in hole_objs]
             T_w = T_WORLD_BASE @ self.T_base_rack @ T_rack_tool
             pos_w, quat_w = _pq(T_w)
             bid = pb.createMultiBody(
                 0.0, col, vis, basePosition=pos_w, baseOrientation=quat_w,
                 linkMasses=[0.0] * k, linkCollisionShapeIndices=[-1] * k, linkVisualShapeIndices=hv,
-                linkPositions=hole_pos, linkOrientations=[[0, 0, 0, 1]] * k,
+                linkPositions=[[0, 0, 0]] * k, linkOrientations=[[0, 0, 0, 1]] * k,
                 linkInertialFramePositions=[[0, 0, 0]] * k, linkInertialFrameOrientations=[[0, 0, 0, 1]] * k,
                 linkParentIndices=[0] * k, linkJointTypes=[pb.JOINT_FIXED] * k, linkJointAxis=[[0, 0, 1]] * k,
                 physicsClientId=cid)

@@ -476,3 +476,44 @@ def test_camera_noise_and_holes_at_320x240():
     with pytest.raises(NotConnectedError):
         w.step()
     w.close()  # idempotent
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def test_generated_tool_flange_is_a_closed_surface_with_the_holes_where_the_pegs_are():
+    from pdlor.kinematics import ToolGeometry
+    from pdlor.sim_hardware.meshes import Mesh, flange_with_holes
+
+    g = ToolGeometry()
+    body, holes = flange_with_holes(0.045, 0.025, list(g.peg_positions_m), 0.0065, 0.0186)
+    solid = Mesh()
+    solid.extend(body)
+    for h in holes:
+        solid.extend(h)
+    V = np.round(np.asarray(solid.vertices) * 1e7).astype(np.int64)
+    edges: dict[tuple, int] = {}
+    for f in solid.faces:
+        for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
+            key = tuple(sorted((tuple(V[a]), tuple(V[b]))))
+            edges[key] = edges.get(key, 0) + 1
+    assert set(edges.values()) == {2}  # watertight: every edge has exactly two triangles
+    for (x, y), h in zip(g.peg_positions_m, holes, strict=True):
+        P = np.asarray(h.vertices)
+        wall = P[np.abs(P[:, 2]) < 1e-12]
+        r = np.hypot(wall[:, 0] - x, wall[:, 1] - y)
+        assert np.allclose(r, 0.0065, atol=1e-9)
+        assert P[:, 2].max() == pytest.approx(0.0186)
+
+
+def test_rendered_depth_of_the_floor_is_the_exact_ray_plane_distance():
+    with SimWorld(SimWorldConfig(camera_width_px=320, camera_height_px=240)) as w:
+        K = w.camera_intrinsics()
+        _, z, seg = w.render(segmentation=True)
+        vs, us = np.nonzero((seg & ((1 << 24) - 1)) == w.floor_id)
+        assert len(vs) > 1000
+        T = np.linalg.inv(w.camera_pose_b)  # floor plane: z = 0 in base
+        n, p0 = T[:3, 2], T[:3, 3]
+        d = np.stack([(us - K.cx) / K.fx, (vs - K.cy) / K.fy, np.ones(len(us))], axis=1)
+        expected = (n @ p0) / (d @ n)
+        assert np.percentile(np.abs(z[vs, us] - expected), 99) < 5e-5
