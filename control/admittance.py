@@ -40,6 +40,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
 from pdlor.control._fast import all_finite, rotvec_to_matrix
 from pdlor.errors import ConfigError, LimitViolation
 from pdlor.geometry import matrix_to_rotvec

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+
 from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.errors import ConfigError

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
+
 from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.pd_force import PdForceConfig, PdForceController

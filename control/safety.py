@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+
 from pdlor.control._fast import all_finite
 from pdlor.errors import ConfigError, LimitViolation
 

@@ -19,8 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pdlor.control._fast import all_finite
-from pdlor.errors import ConfigError, LimitViolation
 from ruckig import (
     ControlInterface,
     InputParameter,
@@ -29,6 +27,9 @@ from ruckig import (
     Ruckig,
     Synchronization,
 )
+
+from pdlor.control._fast import all_finite
+from pdlor.errors import ConfigError, LimitViolation
 
 Vec6 = tuple[float, float, float, float, float, float]
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
 from pdlor.control._fast import all_finite, cross3
 from pdlor.errors import ConfigError
 from pdlor.geometry import rotvec_to_matrix

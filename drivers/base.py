@@ -162,7 +162,7 @@ class RgbdFrame:
 # ----------------------------------------------------------------------------- lifecycle
 
 
-class Device(ABC):
+class Device(ABC):  # noqa: B024 - abstract by role; hooks are optional
     """Lifecycle shared by all devices. Subclasses implement the ``_on_*`` hooks."""
 
     def __init__(self, name: str) -> None:
