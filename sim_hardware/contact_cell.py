@@ -23,9 +23,15 @@ F/T reading
 -----------
 ``enableJointForceTorqueSensor`` on the fixed sensor joint gives the joint reaction; it is
 converted to pdlor's convention (:mod:`pdlor.control.wrench`): the wrench the tool side (payload
-plus environment) exerts on the sensor, at the ``ft_sensor`` origin, in ``ft_sensor`` axes, N and
-N*m. At rest with no contact it is the payload's weight. It includes the payload's inertia
-(as a real sensor does).
+plus environment) exerts on the sensor, at the ``ft_sensor`` origin in ``ft_sensor`` axes, N and
+N*m. At rest with no contact it is the payload's weight; it includes the payload's inertia, as a
+real sensor does. :meth:`ContactCell.contact_wrench_ft` sums the contact forces independently;
+the tests check that the two agree in static contact.
+
+Drive interpolation: a new commanded pose is approached linearly over the physics steps of the
+call (with a velocity feed-forward), as a real servo interpolates between control updates; a
+stepped command makes the series-elastic drive jerk at every update, and the payload's inertia
+then shows in the F/T reading as a force that feeds back into an admittance loop.
 
 Frames: ``T_base_cell`` places the cell's world (z up) in the robot base frame; the end flange,
 sensor and peg frames are those of :mod:`pdlor.kinematics` (``flange``, ``ft_sensor``, ``peg<i>``),
@@ -36,8 +42,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
+
 from pdlor.errors import ConfigError, LimitViolation
 from pdlor.kinematics import ToolGeometry
 from pdlor.sim_hardware.tool_geometry import (
@@ -98,6 +106,22 @@ class ContactCellConfig:
     (z = insertion), N: what the position-controlled 'robot' can push before it gives way."""
     drive_torque_limit_nm: float = 40.0
     """Torque limit of each revolute drive joint, N*m."""
+    drive_mode: Literal["spring", "position"] = "spring"
+    """'spring': series-elastic drive, a Python spring-damper law per physics step in torque
+    mode (the arm + sensor compliance; what an admittance controller can push against stably).
+    'position': PyBullet POSITION_CONTROL motors (the probe's stiff gantry; with a rigid
+    contact it is an infinitely stiff environment, so an admittance loop limit-cycles)."""
+    drive_stiffness_n_m: tuple[float, float, float] = (2.0e5, 2.0e5, 2.0e5)
+    """'spring' mode: translational stiffness of the drive (x, y, z of the flange-down gantry), N/m."""
+    drive_damping_n_s_m: tuple[float, float, float] = (500.0, 500.0, 500.0)
+    """'spring' mode: translational damping, N*s/m."""
+    drive_rot_stiffness_nm_rad: float = 2000.0
+    """'spring' mode: rotational stiffness about each revolute axis, N*m/rad."""
+    drive_rot_damping_nms_rad: float = 4.0
+    """'spring' mode: rotational damping, N*m*s/rad."""
+    carriage_inertia_kgm2: float = 4.0e-3
+    """Inertia (each principal axis) of each intermediate gantry link, kg*m^2 (the arm's
+    reflected wrist inertia; it does not load the sensor)."""
     drive_position_gain: float = 0.2
     """POSITION_CONTROL positionGain (fraction of the error closed per step)."""
     drive_velocity_gain: float = 1.0
@@ -112,6 +136,8 @@ class ContactCellConfig:
             raise ConfigError(f"time_step_s must be in (0, 2 ms], got {self.time_step_s}")
         if self.solver_iterations < 1:
             raise ConfigError("solver_iterations must be >= 1")
+        if self.drive_mode not in ("spring", "position"):
+            raise ConfigError(f"drive_mode must be 'spring' or 'position', got {self.drive_mode!r}")
         if len(self.drive_force_limit_n) != 3 or min(self.drive_force_limit_n) <= 0:
             raise ConfigError("drive_force_limit_n must be 3 values > 0")
         for name in ("payload_mass_kg", "carriage_mass_kg",
@@ -271,9 +297,9 @@ class ContactCell:
         gid = self._gantry
         self._payload_link = 6
         inertia_mm = [v * S * S for v in cfg.payload_inertia_kgm2]
+        inertia_c = [cfg.carriage_inertia_kgm2 * S * S] * 3
         for j in range(6):
-            # intermediate links: inertia comparable to the payload's (solver conditioning)
-            pb.changeDynamics(gid, j, localInertiaDiagonal=inertia_mm, linearDamping=0.0,
+            pb.changeDynamics(gid, j, localInertiaDiagonal=inertia_c, linearDamping=0.0,
                               angularDamping=0.0, jointDamping=0.0, physicsClientId=c)
         pb.changeDynamics(gid, self._payload_link, localInertiaDiagonal=inertia_mm,
                           lateralFriction=cfg.friction, linearDamping=0.0, angularDamping=0.0,
@@ -283,6 +309,15 @@ class ContactCell:
             pb.setJointMotorControl2(gid, j, pb.VELOCITY_CONTROL, force=0, physicsClientId=c)
         pb.enableJointForceTorqueSensor(gid, self._payload_link, True, physicsClientId=c)
         self._forces = [f * _F for f in cfg.drive_force_limit_n] + [cfg.drive_torque_limit_nm * _T] * 3
+        self._fmax = np.array(self._forces)
+        self._spring = cfg.drive_mode == "spring"
+        # spring law in cell units: N/m == kg/s^2 at any length scale; N*m/rad scales by S^2
+        self._k = np.array(list(cfg.drive_stiffness_n_m) + [cfg.drive_rot_stiffness_nm_rad * _T] * 3)
+        self._d = np.array(list(cfg.drive_damping_n_s_m) + [cfg.drive_rot_damping_nms_rad * _T] * 3)
+        # gravity feed-forward: the z joint (gantry z = cell -z) carries links 2..6
+        m_z = 4 * cfg.carriage_mass_kg + cfg.payload_mass_kg
+        self._ff = np.array([0.0, 0.0, -m_z * _GRAVITY_M_S2 * S, 0.0, 0.0, 0.0])
+        self._prev_cmd_q = np.zeros(6)
         self._kp = [cfg.drive_position_gain] * 6
         self._kd = [cfg.drive_velocity_gain] * 6
         self._joints = list(range(6))
@@ -330,6 +365,7 @@ class ContactCell:
             pb.resetJointState(self._gantry, j, float(q[j]), 0.0, physicsClientId=c)
         self._cmd_q[:] = q
         self._cmd_target[:] = q
+        self._prev_cmd_q[:] = q
         self._have_cmd = True
         self._apply_motor(q)
         self._last_wrench_ft = self.payload_weight_ft()
@@ -342,6 +378,8 @@ class ContactCell:
         self._cmd_target[:] = q
 
     def _apply_motor(self, q: np.ndarray) -> None:
+        if self._spring:
+            return
         self._pb.setJointMotorControlArray(
             self._gantry, self._joints, self._pb.POSITION_CONTROL, targetPositions=q.tolist(),
             targetVelocities=[0.0] * 6, forces=self._forces, positionGains=self._kp,
@@ -351,14 +389,32 @@ class ContactCell:
     def step_physics(self, n_steps: int = 1) -> np.ndarray:
         """Advance ``n_steps`` physics steps towards the commanded pose (rate limited).
         Returns the F/T wrench (6,) after the last step: ft_sensor frame, N and N*m."""
-        pb, c = self._pb, self._cid
+        pb, c, gid = self._pb, self._cid, self._gantry
         dt = self.cfg.time_step_s
         dmax = np.array([self.cfg.max_flange_speed_m_s * S * dt] * 3
                         + [self.cfg.max_flange_rate_rad_s * dt] * 3)
+        joints = self._joints
+        # the new target is approached linearly over the n steps (the commanded pose of a
+        # real servo is interpolated between control updates, not stepped), rate limited
+        inc = np.clip((self._cmd_target - self._cmd_q) / n_steps, -dmax, dmax)
+        qd_ff = inc / dt
         for _ in range(n_steps):
-            delta = self._cmd_target - self._cmd_q
-            if np.any(np.abs(delta) > 1e-12):
-                self._cmd_q += np.clip(delta, -dmax, dmax)
+            remaining = self._cmd_target - self._cmd_q
+            moving = bool(np.any(np.abs(remaining) > 1e-12))
+            if moving:
+                self._prev_cmd_q[:] = self._cmd_q
+                step = np.where(np.abs(remaining) < np.abs(inc), remaining, inc)
+                self._cmd_q += step
+            if self._spring:
+                sts = pb.getJointStates(gid, joints, physicsClientId=c)
+                q = np.fromiter((s_[0] for s_ in sts), float, 6)
+                qd = np.fromiter((s_[1] for s_ in sts), float, 6)
+                qd_cmd = qd_ff if moving else 0.0
+                tau = self._k * (self._cmd_q - q) + self._d * (qd_cmd - qd) + self._ff
+                np.clip(tau, -self._fmax, self._fmax, out=tau)
+                pb.setJointMotorControlArray(gid, joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
+                                             physicsClientId=c)
+            elif moving:
                 self._apply_motor(self._cmd_q)
             pb.stepSimulation(physicsClientId=c)
             self.sim_time_s += dt
@@ -377,12 +433,12 @@ class ContactCell:
 
     # ------------------------------------------------------------------ readings
     def _read_wrench(self) -> np.ndarray:
+        """The F/T reading: PyBullet's joint force/torque sensor on the fixed sensor joint,
+        converted to pdlor's convention (tool side on sensor, sensor origin and axes, N, N*m)."""
         pb = self._pb
-        st = pb.getJointState(self._gantry, self._payload_link, physicsClientId=self._cid)
-        r = st[2]
-        # Bullet reports the reaction on the child (payload) link in the sensor-joint axes, the
-        # torque taken about the payload's centre of mass; the tool side exerts the opposite on
-        # the sensor, and the torque is moved to the sensor origin: tau_o = tau_c + c x f.
+        r = pb.getJointState(self._gantry, self._payload_link, physicsClientId=self._cid)[2]
+        # reaction on the child (payload) link, sensor-joint axes, torque about the payload's
+        # centre of mass; the tool side exerts the opposite on the sensor; tau_o = tau_c + c x f
         f = np.array([-r[0] / _F, -r[1] / _F, -r[2] / _F])
         tau = np.array([-r[3] / _T, -r[4] / _T, -r[5] / _T]) + np.cross(self._com_link_m, f)
         return np.concatenate([f, tau])
@@ -494,3 +550,113 @@ class ContactCell:
             self.close()
         except Exception:  # noqa: BLE001
             pass
+
+
+@dataclass
+class ProbeResult:
+    """Outcome of one :func:`insertion_probe` run (SI)."""
+
+    first_contact_depth_m: float
+    """Tip-centre depth below the tool face when the contact normal force first exceeded
+    ``contact_threshold_n`` (inf if never)."""
+    final_depth_m: float
+    """Tip-centre depth at the end of the hold."""
+    depth_before_hold_m: float
+    """Tip-centre depth when the commanded descent ended (progress during the hold = final - this)."""
+    max_penetration_m: float
+    """Deepest interpenetration seen (tunnelling check)."""
+    peak_normal_force_n: float
+    """Largest summed contact normal force."""
+    final_wrench_ft: np.ndarray
+    """F/T reading at the end (ft_sensor frame, N, N*m)."""
+    final_force_rise_n: float
+    """|F| at the end minus |F| of the payload weight: > 0 when pressing/jammed."""
+    max_speed_m_s: float
+    """Largest peg-tip speed seen (explosion check)."""
+    finite: bool
+    """No NaN/inf anywhere in poses and wrenches."""
+
+
+def insertion_probe(
+    cell: ContactCell,
+    *,
+    tilt_rad: float,
+    offset_m: float,
+    direction_rad: float,
+    start_height_m: float = 0.0005,
+    target_depth_m: float = 0.012,
+    fast_until_depth_m: float = -0.0005,
+    fast_speed_m_s: float = 0.04,
+    slow_speed_m_s: float = 0.01,
+    hold_s: float = 0.05,
+    control_dt_s: float = 0.002,
+    contact_threshold_n: float = 1.0,
+    tool_index: int = 0,
+) -> ProbeResult:
+    """Drive a peg (one-peg cell: peg 0) straight down into hole 0 of ``tool_index``.
+
+    The peg axis is tilted by ``tilt_rad`` so that its tip is displaced towards
+    ``direction_rad`` (angle in the tool's xy plane) and the tip centre starts ``offset_m``
+    from the hole axis in that same direction, ``start_height_m`` above the face (the geometry of
+    perf_probe.md 4b, where h1 = (R + off - r/cos th)/tan th). The commanded tip descends at
+    ``fast_speed_m_s`` until the tip is ``fast_until_depth_m`` deep, then at ``slow_speed_m_s``
+    to ``target_depth_m``, and is held for ``hold_s``. Monitoring every ``control_dt_s``.
+    """
+    T_tool = cell.T_cell_tool[tool_index]
+    hole = np.asarray(tool_hole_positions_m(cell.tool_geometry.peg_positions_m)[0])
+    u_t = np.array([math.cos(direction_rad), math.sin(direction_rad), 0.0])
+    axis_t = np.array([-u_t[1], u_t[0], 0.0])  # z x u
+    G = T_tool @ T_TOOL_FLANGE_GOAL
+    from pdlor.geometry import rotvec_to_matrix
+
+    R_tilt = rotvec_to_matrix(-(T_tool[:3, :3] @ axis_t) * tilt_rad)
+    R = R_tilt @ G[:3, :3]
+    L = cell.geometry.peg_length_m
+    peg0 = np.array([cell.peg_xy_m[0][0], cell.peg_xy_m[0][1], L])
+
+    def pose_for_tip_depth(depth: float) -> np.ndarray:
+        tip_t = np.array([hole[0], hole[1], -depth]) + u_t * offset_m
+        tip_c = T_tool[:3, :3] @ tip_t + T_tool[:3, 3]
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = tip_c - R @ peg0
+        return T
+
+    depth_cmd = -start_height_m
+    cell.reset_flange(pose_for_tip_depth(depth_cmd), frame="cell")
+    n_sub = max(1, int(round(control_dt_s / cell.cfg.time_step_s)))
+    first = math.inf
+    max_pen = 0.0
+    peak_fn = 0.0
+    max_v = 0.0
+    finite = True
+    prev_tip = cell.peg_tips_cell()[0]
+
+    def monitor() -> None:
+        nonlocal first, max_pen, peak_fn, max_v, finite, prev_tip
+        fn, pen, _ = cell.contact_summary()
+        tip = cell.peg_tips_cell()[0]
+        d = float(cell.peg_depths_m(tool_index)[0])
+        if fn > contact_threshold_n and first == math.inf:
+            first = d
+        max_pen = max(max_pen, pen)
+        peak_fn = max(peak_fn, fn)
+        max_v = max(max_v, float(np.linalg.norm(tip - prev_tip)) / control_dt_s)
+        prev_tip = tip
+        if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(cell.wrench_ft))):
+            finite = False
+
+    while depth_cmd < target_depth_m and finite:
+        v = fast_speed_m_s if depth_cmd < fast_until_depth_m else slow_speed_m_s
+        depth_cmd = min(target_depth_m, depth_cmd + v * control_dt_s)
+        cell.set_flange_command(pose_for_tip_depth(depth_cmd), frame="cell")
+        cell.step_physics(n_sub)
+        monitor()
+    before_hold = float(cell.peg_depths_m(tool_index)[0])
+    for _ in range(int(round(hold_s / control_dt_s))):
+        cell.step_physics(n_sub)
+        monitor()
+    w = cell.wrench_ft
+    rise = float(np.linalg.norm(w[:3]) - np.linalg.norm(cell.payload_weight_ft()[:3]))
+    return ProbeResult(first, float(cell.peg_depths_m(tool_index)[0]), before_hold, max_pen, peak_fn,
+                       w, rise, max_v, finite and bool(np.all(np.isfinite(w))))

@@ -1,0 +1,196 @@
+"""Contact cell physics (perf_probe.md 4b): geometry-true insertion, jamming and blocking at
+0.07 mm clearance, F/T correctness, no tunnelling/NaN, admittance stability against the face.
+
+Each case runs ``PDLOR_CONTACT_EPISODES`` seeded episodes (default 8; the issue's 50 per case
+run in ``bench/validate_contact.py``) and must hold on every one of them."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from pdlor.kinematics import ToolGeometry
+from pdlor.sim_hardware.contact_cell import (
+    ContactCell,
+    ContactCellConfig,
+    ToolSpec,
+    insertion_probe,
+)
+from pdlor.sim_hardware.tool_geometry import PegHoleGeometry, hole_boxes
+
+N_EP = int(os.environ.get("PDLOR_CONTACT_EPISODES", "8"))
+ONE_PEG = ToolGeometry(peg_positions_m=((0.0, 0.0),))
+# the probe's stiff, force-limited position-controlled gantry (40 N push, 100 N lateral)
+STIFF = ContactCellConfig(drive_mode="position", drive_force_limit_n=(100.0, 100.0, 40.0),
+                          drive_torque_limit_nm=20.0)
+SPRING = ContactCellConfig(drive_mode="spring", drive_force_limit_n=(100.0, 100.0, 40.0),
+                           drive_torque_limit_nm=20.0)
+GEOM = PegHoleGeometry()
+
+
+@pytest.fixture(scope="module", params=["position", "spring"])
+def cell(request):
+    c = ContactCell(tool_geometry=ONE_PEG, config=STIFF if request.param == "position" else SPRING)
+    yield c
+    c.close()
+
+
+def test_geometry_table2_and_hole_is_exact_polygon():
+    assert GEOM.radial_clearance_m == pytest.approx(0.07e-3)
+    # every box lies outside the inscribed polygon: its inner face plane is at >= R
+    boxes = hole_boxes(GEOM, (0.0, 0.0))
+    assert len(boxes) == GEOM.polygon_sides + 1
+    # rigid predictions quoted by the probe
+    assert GEOM.first_contact_depth_m(math.radians(1), 0.05e-3) * 1e3 == pytest.approx(6.8, abs=0.05)
+    assert GEOM.wedge_depth_m(math.radians(2)) * 1e3 == pytest.approx(4.2, abs=0.05)
+
+
+def test_hole_wall_is_closed_all_round(cell):
+    """Regression: PyBullet caps compound shapes at 16 children; a ring of 33 boxes in one
+    compound silently lost half its walls. Every direction must be blocked at the hole radius."""
+    import pybullet as pb
+
+    T = cell.goal_flange_pose_cell(0)
+    T[2, 3] += 0.05
+    cell.reset_flange(T, "cell")
+    for az in np.linspace(0, 2 * np.pi, 64, endpoint=False):
+        hit = pb.rayTest([0, 0, -5.0], [20 * np.cos(az), 20 * np.sin(az), -5.0],
+                         physicsClientId=cell._cid)[0]
+        r_mm = math.hypot(hit[3][0], hit[3][1])
+        assert hit[0] >= 0 and 6.49 < r_mm < 6.54, (az, r_mm)
+
+
+def test_rest_reading_is_payload_weight_and_matches_contact_sum(cell):
+    T = cell.goal_flange_pose_cell(0)
+    T[2, 3] += 0.02
+    cell.reset_flange(T, "cell")
+    w = cell.step_physics(200)
+    assert np.allclose(w, cell.payload_weight_ft(), atol=1e-3)
+    assert w[2] == pytest.approx(cell.cfg.payload_mass_kg * 9.80665, rel=1e-3)
+    # pressing on the face (blocked, static): sensor == weight + independently summed contacts
+    r = insertion_probe(cell, tilt_rad=0.0, offset_m=1.0e-3, direction_rad=0.3, hold_s=0.1)
+    w = cell.wrench_ft
+    expect = cell.payload_weight_ft() + cell.contact_wrench_ft()
+    assert np.allclose(w[:3], expect[:3], atol=1.0), (w, expect)  # 2 % of the 44 N
+    assert np.allclose(w[3:], expect[3:], atol=0.05), (w, expect)
+    assert w[2] < -30.0 and r.final_depth_m < 0.05e-3
+
+
+@pytest.mark.slow
+def test_aligned_within_clearance_inserts_without_force(cell):
+    rng = np.random.default_rng(1)
+    for ep in range(N_EP):
+        off = rng.uniform(0.0, 0.05e-3)
+        az = rng.uniform(0, 2 * np.pi)
+        r = insertion_probe(cell, tilt_rad=0.0, offset_m=off, direction_rad=az,
+                            fast_until_depth_m=0.012, hold_s=0.02)
+        assert r.finite, ep
+        assert r.final_depth_m > 0.0118, (ep, r)
+        assert r.peak_normal_force_n < 0.5, (ep, r)
+        assert np.allclose(r.final_wrench_ft, cell.payload_weight_ft(), atol=0.02), (ep, r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tilt_deg", [1.0, 2.0])
+def test_tilt_touches_at_predicted_depth_then_jams(cell, tilt_deg):
+    rng = np.random.default_rng(int(tilt_deg * 10))
+    th = math.radians(tilt_deg)
+    for ep in range(N_EP):
+        off = rng.uniform(0.0, 0.05e-3)
+        az = rng.uniform(0, 2 * np.pi)
+        h1 = GEOM.first_contact_depth_m(th, off)
+        h2 = GEOM.wedge_depth_m(th)
+        r = insertion_probe(cell, tilt_rad=th, offset_m=off, direction_rad=az,
+                            fast_until_depth_m=h1 - 1.5e-3, target_depth_m=h2 + 2.5e-3)
+        assert r.finite, ep
+        assert abs(r.first_contact_depth_m - h1) < 1.0e-3, (ep, h1, r)
+        # jammed: short of the free 12 mm, within the wedge depth + 1.5 mm, no progress while
+        # the drive keeps pushing, and the force rose far above the payload weight
+        assert r.final_depth_m < h2 + 1.5e-3, (ep, h2, r)
+        assert r.final_depth_m - r.depth_before_hold_m < 0.1e-3, (ep, r)
+        assert r.final_force_rise_n > 20.0, (ep, r)
+        assert r.max_penetration_m < 0.05e-3, (ep, r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("offset_mm", [0.5, 1.0])
+def test_offset_beyond_clearance_is_blocked_at_surface(cell, offset_mm):
+    rng = np.random.default_rng(int(offset_mm * 100))
+    for ep in range(N_EP):
+        az = rng.uniform(0, 2 * np.pi)
+        r = insertion_probe(cell, tilt_rad=0.0, offset_m=offset_mm * 1e-3, direction_rad=az,
+                            target_depth_m=0.002, hold_s=0.03)
+        assert r.finite, ep
+        assert r.final_depth_m < 0.02e-3, (ep, r)  # no sinking over a rounded edge
+        assert r.max_penetration_m < 0.02e-3, (ep, r)  # no tunnelling
+        assert r.final_wrench_ft[2] < -30.0, (ep, r)  # the 40 N push shows as -Fz
+        assert r.max_speed_m_s < 0.1, (ep, r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("action", [0.0, 0.5, 1.0])
+def test_admittance_on_stiff_face_is_stable_over_k_range(action):
+    """Flange face pushed onto the tool face (aligned pegs inside) by the admittance controller,
+    reference 3 mm below the seat: the force settles at K*3 mm, with no growing oscillation."""
+    from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
+    from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
+
+    cell = ContactCell(tool_geometry=ONE_PEG)
+    try:
+        G = cell.goal_flange_pose_cell(0)
+        T0 = G.copy()
+        T0[2, 3] += 0.0005
+        cell.reset_flange(T0, "cell")
+        ctrl = AdmittanceController(AdmittanceConfig())
+        T_ref = G.copy()
+        T_ref[2, 3] -= 0.003
+        ctrl.reset(T0)
+        ctrl.set_reference(T_ref)
+        ctrl.set_stiffness_action(np.full(6, action))
+        wp = WrenchProcessor(WrenchProcessorConfig(
+            payload_mass_kg=cell.cfg.payload_mass_kg, payload_com_ft_m=tuple(cell._com_link_m),
+            ctrl_position_ft_m=(0.0, 0.0, -cell.ft_in_flange_m)))
+        fz = []
+        for _ in range(400):  # 0.8 s at 2 ms
+            we = wp.process(cell.wrench_ft, cell.ft_pose_b()[:3, :3], 0.002)
+            cell.set_flange_command(ctrl.update(we, 0.002), "cell")
+            cell.step_physics(4)
+            fz.append(we[2])
+        fz = np.asarray(fz)
+        k_z = ctrl.stiffness[2]
+        expected = k_z * 0.003
+        late, mid = fz[-100:], fz[-200:-100]
+        assert np.all(np.isfinite(fz))
+        assert late.std() <= max(mid.std(), 0.05) * 1.05 + 1e-6  # not growing
+        assert late.std() < 0.5
+        if k_z * 0.003 > 1.0:  # settled at the spring force (low K is still creeping)
+            assert late.mean() == pytest.approx(expected, rel=0.15)
+        assert np.max(np.abs(fz)) < 100.0
+    finally:
+        cell.close()
+
+
+def test_tools_on_rack_and_flange_pose_roundtrip():
+    tools = [ToolSpec((0.0, 0.0, 0.0)), ToolSpec((0.2, 0.0, 0.0), yaw_rad=0.3)]
+    T_base_cell = np.eye(4)
+    T_base_cell[:3, 3] = (0.6, -0.2, 0.1)
+    cell = ContactCell(tools=tools, T_base_cell=T_base_cell)
+    try:
+        assert cell.n_pegs == 3
+        G = cell.goal_flange_pose_b(1)
+        T = G.copy()
+        T[2, 3] += 0.001  # pegs 13.4 mm inside tool 1's holes
+        cell.reset_flange(T, "base")
+        assert np.allclose(cell.flange_pose_b(), T, atol=1e-9)
+        d = cell.peg_depths_m(1)
+        assert np.allclose(d, 0.0134, atol=1e-6)
+        assert np.allclose(cell.peg_offsets_m(1), 0.0, atol=1e-6)
+        w = cell.step(T, 0.01)  # host interface: 20 physics steps
+        assert np.allclose(w, cell.payload_weight_ft(), atol=0.05)
+        with pytest.raises(ValueError):
+            cell.step(np.full((4, 4), np.nan), 0.001)
+    finally:
+        cell.close()
