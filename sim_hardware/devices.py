@@ -97,61 +97,74 @@ class _Hold:
 
 
 class _Servo:
-    """Servo target tracking (UR ``servoj``-like). The drive set-point follows the latest target
-    with the target's own velocity (estimated from consecutive commands) plus a braking-distance
-    limited correction, under the joint speed limits and an acceleration limit, so a jump in the
-    target never asks the joint motors for more than they can do."""
+    """Servo target tracking (UR ``servoj``-like). The drive set-point moves from the previous
+    target to the new one over one command period (reaching ``q`` when the next command is
+    due), using the target's velocity estimated from consecutive commands, plus a
+    braking-distance-limited correction under the joint speed limits and an acceleration limit,
+    so a jump in the target never asks the joint motors for more than they can do.
+
+    Evaluated every physics step, so it is written in plain floats (6 joints: several times
+    faster than small numpy arrays)."""
 
     kind = "servo"
     finished = True
 
     def __init__(self, q_now: np.ndarray, v_now: np.ndarray, dq_max: np.ndarray, accel: float,
                  blend_s: float) -> None:
-        self.q_drive = q_now.copy()
-        self.v_drive = v_now.copy()
-        self.q_target = q_now.copy()
-        self.v_ff = np.zeros(6)
+        self.q_drive = [float(x) for x in q_now]
+        self.v_drive = [float(x) for x in v_now]
+        self.q_target = list(self.q_drive)
+        self.v_ff = [0.0] * 6
         self.t_cmd = -math.inf
         self.ff_timeout = _SERVO_FF_TIMEOUT_S
         self.period = 0.0
-        self.dq_max = dq_max
-        self.accel = accel
-        self.blend_s = blend_s
+        self.dq_max = [float(x) for x in dq_max]
+        self.accel = float(accel)
+        self.blend_s = float(blend_s)
 
     def command(self, q: np.ndarray, t: float) -> None:
         gap = t - self.t_cmd
+        qn = [float(x) for x in q]
         if 0.0 < gap <= _SERVO_FF_TIMEOUT_S:
-            v = (q - self.q_target) / gap
+            v = [(a - b) / gap for a, b in zip(qn, self.q_target, strict=True)]
             # A target that jumps faster than the joints can move is a step, not a trajectory.
-            self.v_ff = v if np.all(np.abs(v) <= self.dq_max) else np.zeros(6)
+            ok = all(abs(vi) <= m for vi, m in zip(v, self.dq_max, strict=True))
+            self.v_ff = v if ok else [0.0] * 6
             self.ff_timeout = min(_SERVO_FF_TIMEOUT_S, 1.5 * gap)
             self.period = gap
         elif gap > 0.0:
-            self.v_ff = np.zeros(6)
+            self.v_ff = [0.0] * 6
             self.period = 0.0
-        self.q_target = q.copy()
+        self.q_target = qn
         self.t_cmd = t
 
-    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, t: float, dt: float) -> tuple[list[float], list[float]]:
         if t - self.t_cmd > self.ff_timeout:
-            self.v_ff = np.zeros(6)
-        # Like UR servoj(q, t=period): the set-point moves from the previous target to the new
-        # one over one command period, reaching ``q`` when the next command is due.
-        target = self.q_target + self.v_ff * min(0.0, t - self.t_cmd - self.period)
-        e = target - (self.q_drive + self.v_ff * dt)  # gap left after the feed-forward step
-        ae = np.abs(e)
-        corr = np.sign(e) * np.minimum(ae / self.blend_s, np.sqrt(2.0 * self.accel * ae))
-        v_des = np.clip(self.v_ff + corr, -self.dq_max, self.dq_max)
-        dv = np.clip(v_des - self.v_drive, -self.accel * dt, self.accel * dt)
-        self.v_drive = self.v_drive + dv
-        step = self.v_drive * dt
-        # Never step past the target because of the discretisation.
-        over = (np.abs(step) > ae) & (np.sign(step) == np.sign(e)) & (self.v_ff == 0.0)
-        if np.any(over):
-            step = np.where(over, e, step)
-            self.v_drive = np.where(over, 0.0, self.v_drive)
-        self.q_drive = self.q_drive + step
-        return self.q_drive, self.v_drive
+            self.v_ff = [0.0] * 6
+        lead = min(0.0, t - self.t_cmd - self.period)
+        a, blend, amax_dt = self.accel, self.blend_s, self.accel * dt
+        qd, vd = self.q_drive, self.v_drive
+        q_out, v_out = [0.0] * 6, [0.0] * 6
+        for i in range(6):
+            vff = self.v_ff[i]
+            target = self.q_target[i] + vff * lead
+            e = target - (qd[i] + vff * dt)  # gap left after the feed-forward step
+            ae = abs(e)
+            corr = min(ae / blend, math.sqrt(2.0 * a * ae))
+            v_des = vff + (corr if e >= 0.0 else -corr)
+            m = self.dq_max[i]
+            v_des = m if v_des > m else (-m if v_des < -m else v_des)
+            dv = v_des - vd[i]
+            dv = amax_dt if dv > amax_dt else (-amax_dt if dv < -amax_dt else dv)
+            v = vd[i] + dv
+            step = v * dt
+            e_now = target - qd[i]
+            if vff == 0.0 and abs(step) > abs(e_now) and step * e_now > 0.0:
+                step, v = e_now, 0.0  # never step past a still target
+            q_out[i] = qd[i] + step
+            v_out[i] = v
+        self.q_drive, self.v_drive = q_out, v_out
+        return q_out, v_out
 
 
 class _Speed:
@@ -162,7 +175,7 @@ class _Speed:
     def __init__(self, q_now: np.ndarray, v_now: np.ndarray, v_target: np.ndarray, accel: float,
                  stopping: bool = False) -> None:
         self.q = q_now.copy()
-        self.v = v_now.copy()
+        self.v = np.asarray(v_now, dtype=np.float64).copy()
         self.v_target = v_target.copy()
         self.accel = accel
         self.stopping = stopping
@@ -226,12 +239,15 @@ class SimArm(Arm):
         self._q_min = np.asarray(kin.q_min_rad, dtype=np.float64)
         self._q_max = np.asarray(kin.q_max_rad, dtype=np.float64)
         self._dq_max = np.asarray(kin.dq_max_rad_s, dtype=np.float64)
+        self._q_min_l = self._q_min.tolist()
+        self._q_max_l = self._q_max.tolist()
         q, _ = world.joint_state()
         self._gen: _Hold | _Servo | _Speed | _JointPath = _Hold(q)
         self._v_cmd = np.zeros(6)
         self._q_cmd = q.copy()
         self._safety = SafetyMode.NORMAL
         self.protective_stop_reason = ""
+        self._read_cache: tuple[tuple, ArmState] | None = None
 
     # -------------------------------------------------------------- lifecycle hooks
 
@@ -254,6 +270,7 @@ class SimArm(Arm):
         self._v_cmd = np.zeros(6)
 
     def _on_world_reset(self, q: np.ndarray) -> None:
+        self._read_cache = None
         self._gen = _Hold(q)
         self._v_cmd = np.zeros(6)
         self._q_cmd = q.copy()
@@ -268,9 +285,10 @@ class SimArm(Arm):
         if gen.kind == "hold" and self._q_cmd is gen.q:  # type: ignore[union-attr]
             return  # drive already holding this target
         q, dq = gen.sample(t_s, dt_s)
-        if np.any(q < self._q_min) or np.any(q > self._q_max):
+        lo, hi = self._q_min_l, self._q_max_l
+        if any(x < lo[i] or x > hi[i] for i, x in enumerate(q)):
             # Only speed_joint can run into a limit (other targets are checked up front).
-            q = np.clip(q, self._q_min, self._q_max)
+            q = np.clip(np.asarray(q, dtype=np.float64), self._q_min, self._q_max)
             self._enter_protective_stop("joint position limit reached", q)
             return
         self._v_cmd = dq
@@ -332,12 +350,23 @@ class SimArm(Arm):
         return np.asarray(self._v_cmd, dtype=np.float64).copy()
 
     def read(self) -> ArmState:
+        """State now. The pose is cached per physics step, so several readers in one control
+        tick (daemon, RTDE emulator) pay for the kinematics once; arrays are fresh copies."""
         with self.world.lock:
             self._require_readable()
-            q, dq = self.world.joint_state()
-            T = self.world.kinematics.fk(q, "tool0")
-            return ArmState(self.world.clock.now_s(), q, dq, Pose.from_matrix(T, "base", "tool0"),
-                            self.robot_mode, self._safety)
+            w = self.world
+            key = (w.steps, self.robot_mode, self._safety, id(w))
+            c = self._read_cache
+            if c is not None and c[0] == key:
+                st = c[1]
+                return ArmState(st.stamp_s, st.q_rad.copy(), st.dq_rad_s.copy(), st.tcp_pose_b, st.robot_mode,
+                                st.safety_mode)
+            q, dq = w.joint_state()
+            T = w.kinematics.fk(q, "tool0")
+            st = ArmState(w.clock.now_s(), q, dq, Pose.from_matrix(T, "base", "tool0"), self.robot_mode, self._safety)
+            self._read_cache = (key, ArmState(st.stamp_s, q.copy(), dq.copy(), st.tcp_pose_b, st.robot_mode,
+                                              st.safety_mode))
+            return st
 
     # -------------------------------------------------------------- commands
 

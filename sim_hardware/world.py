@@ -640,9 +640,13 @@ class SimWorld:
                 c = self._q_cache = (self._steps, q, dq)
             return c[1].copy(), c[2].copy()
 
-    def _apply_drive(self, q_target: np.ndarray, dq_target: np.ndarray) -> None:
+    def _apply_drive(self, q_target: np.ndarray | list[float], dq_target: np.ndarray | list[float]) -> None:
+        if isinstance(q_target, np.ndarray):
+            q_target = q_target.tolist()
+        if isinstance(dq_target, np.ndarray):
+            dq_target = dq_target.tolist()
         pb.setJointMotorControlArray(self.arm_id, self.joint_ids, pb.POSITION_CONTROL,
-                                     targetPositions=q_target.tolist(), targetVelocities=dq_target.tolist(),
+                                     targetPositions=q_target, targetVelocities=dq_target,
                                      forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
                                      physicsClientId=self.cid)
 
