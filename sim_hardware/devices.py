@@ -29,6 +29,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
+
 from pdlor.drivers.base import (
     Arm,
     ArmLimits,

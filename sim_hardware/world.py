@@ -45,6 +45,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import pybullet as pb
+
 from pdlor.clock import SteppedClock
 from pdlor.errors import ConfigError, LimitViolation, NotConnectedError
 from pdlor.geometry import matrix_to_quat, quat_to_matrix

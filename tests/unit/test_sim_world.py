@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+
 from pdlor.drivers.base import Lifecycle, RobotMode, SafetyMode
 from pdlor.errors import LifecycleError, LimitViolation, NotConnectedError, SafetyStop
 from pdlor.geometry import Pose, rotation_angle_rad
