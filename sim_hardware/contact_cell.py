@@ -221,6 +221,7 @@ class ContactCell:
         T = self.goal_flange_pose_cell(0)
         T[2, 3] += 0.02
         self.reset_flange(T, frame="cell")
+        self._pending_teleport = True
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -422,14 +423,25 @@ class ContactCell:
         return self._last_wrench_ft.copy()
 
     def step(self, T_base_flange: np.ndarray, dt_s: float) -> np.ndarray:
-        """Host interface for the metre-scale arm world: command ``T_base_flange`` (4x4, m) and
-        advance ``dt_s`` (rounded to whole physics steps, at least one). Returns the F/T wrench
-        in the ``ft_sensor`` frame [N, N, N, N*m, N*m, N*m] (tool side on sensor)."""
+        """Host interface (``pdlor.sim_hardware.world.ContactModel``) for the metre-scale arm
+        world: command ``T_base_flange`` (4x4, m) and advance ``dt_s`` (rounded to whole physics
+        steps, at least one). Returns the CONTACT wrench the tool exerts on the sensor, ft_sensor
+        frame [N, N, N, N*m, N*m, N*m]: the cell's reading minus the payload's static weight (the
+        host adds its own payload wrench). The first call after construction or :meth:`reset`
+        teleports the cell's flange to the commanded pose instead of dragging it there."""
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise LimitViolation(f"dt_s must be > 0, got {dt_s}")
-        self.set_flange_command(T_base_flange, "base")
+        if self._pending_teleport:
+            self.reset_flange(T_base_flange, "base")
+            self._pending_teleport = False
+        else:
+            self.set_flange_command(T_base_flange, "base")
         n = max(1, int(round(dt_s / self.cfg.time_step_s)))
-        return self.step_physics(n)
+        return self.step_physics(n) - self.payload_weight_ft()
+
+    def reset(self) -> None:
+        """Host reset hook: the next :meth:`step` re-seats the flange at its commanded pose."""
+        self._pending_teleport = True
 
     # ------------------------------------------------------------------ readings
     def _read_wrench(self) -> np.ndarray:

@@ -188,8 +188,13 @@ def test_tools_on_rack_and_flange_pose_roundtrip():
         d = cell.peg_depths_m(1)
         assert np.allclose(d, 0.0134, atol=1e-6)
         assert np.allclose(cell.peg_offsets_m(1), 0.0, atol=1e-6)
-        w = cell.step(T, 0.01)  # host interface: 20 physics steps
-        assert np.allclose(w, cell.payload_weight_ft(), atol=0.05)
+        w = cell.step(T, 0.01)  # host interface: 20 physics steps, contact wrench only
+        assert np.allclose(w, 0.0, atol=0.05)
+        T_press = T.copy()
+        T_press[2, 3] -= 0.0015  # 0.5 mm into the face: the spring drive pushes ~100 N
+        for _ in range(50):
+            w = cell.step(T_press, 0.002)
+        assert w[2] < -20.0  # the face pushes the tool back (-z of the sensor)
         with pytest.raises(ValueError):
             cell.step(np.full((4, 4), np.nan), 0.001)
     finally:

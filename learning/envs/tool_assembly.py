@@ -1,0 +1,409 @@
+"""Multi-peg-in-hole tool assembly as a Gymnasium goal environment (paper section 4-5).
+
+One episode: the end flange (three pegs by default) starts at the hand-off pose of visual coarse
+localisation, pegs ``handoff_height_m`` above the tool's holes, with that localisation's error
+(uniform in a ball of ``handoff_position_error_m`` and a random axis rotation up to
+``handoff_orientation_error_rad``). Each policy step (``policy_dt_s`` = 20 ms of simulated time)
+the agent picks the 6-D admittance stiffness; the admittance controller runs at ``control_dt_s``
+(2 ms) and the contact cell at its physics rate (0.5 ms by default).
+
+Insertion drive (part of the task definition): the admittance reference pose starts at the
+hand-off pose and moves along the flange's z axis at ``insertion_speed_m_s`` until it lies
+``insertion_overtravel_m`` beyond the *believed* mated pose (true mated pose composed with the
+hand-off error), where it stays. With the pegs blocked, K_z times the reference's lead is the
+insertion force (at most K_z * overtravel once the reference has arrived); the lateral and
+rotational stiffness decide how far contact forces may correct the hand-off error.
+
+Observation (``observation``, 12-D float32, clipped to [-10, 10]):
+
+* [0:3] flange position minus true mated position, base axes, divided by ``obs_position_scale_m``
+* [3:6] rotation vector of R_flange R_goal^T (base axes), divided by ``obs_rotation_scale_rad``
+* [6:9] external force at the F/T sensor (gravity compensated), ft_sensor axes, / force limit
+* [9:12] external torque at the sensor origin, ft_sensor axes, / torque limit
+
+(The pose error uses the true hole pose, as the paper's state and goal do; a real robot only has
+its estimate.) ``achieved_goal`` / ``desired_goal`` (6-D) are the flange pose and the true mated
+pose relative to the tool's nominal mated pose, same units and scales as [0:6].
+
+Action: Box(0, 1, (6,)): stiffness (x, y, z, rx, ry, rz) mapped linearly to [k_min, k_max] of
+:class:`~pdlor.control.admittance.AdmittanceConfig`.
+
+Termination: success (every peg within ``success_depth_tolerance_m`` of full depth, 14.4 mm, with
+|F| < force limit and |T| < torque limit) or failure (|F| or |T| of the compensated wrench over
+its limit at any control step). Truncation: ``max_episode_steps`` (100) reached.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
+from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
+from pdlor.errors import ConfigError
+from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
+
+Task = Literal["single-tool", "multi-tool"]
+
+
+@dataclass(frozen=True)
+class ToolAssemblyConfig:
+    """Task definition of the tool assembly environment (SI units)."""
+
+    task: Task = "single-tool"
+    """'single-tool': one tool, hole pose fixed; 'multi-tool': one of ``n_tools`` per episode,
+    its pose randomised within the bounds below."""
+    n_tools: int = 3
+    """Tools on the rack in 'multi-tool' (one is used per episode)."""
+    rack_spacing_m: float = 0.15
+    """Distance between tools on the rack (x of the cell), m."""
+    tool_position_jitter_m: float = 0.005
+    """'multi-tool': each episode the chosen tool moves uniformly within +- this in x and y, m."""
+    tool_yaw_jitter_rad: float = 0.1
+    """'multi-tool': and rotates uniformly within +- this about the vertical, rad."""
+    handoff_position_error_m: float = 0.002
+    """Coarse-localisation position error at hand-off: uniform in a disc of this radius
+    (horizontal), m."""
+    handoff_orientation_error_rad: float = math.radians(2.0)
+    """Coarse-localisation orientation error: random horizontal axis, angle uniform up to this."""
+    handoff_height_m: float = 0.001
+    """Peg tips start this far above the tool face (before the error is applied), m."""
+    insertion_overtravel_m: float = 0.004
+    """The admittance reference lies this far beyond the believed mated pose, m."""
+    insertion_speed_m_s: float = 0.015
+    """Speed of the admittance reference along the insertion axis, m/s."""
+    max_episode_steps: int = 100
+    """Policy steps before truncation."""
+    policy_dt_s: float = 0.02
+    """Simulated time per policy step."""
+    control_dt_s: float = 0.002
+    """Admittance controller period."""
+    force_limit_n: float = 100.0
+    """|F| limit (external force at the sensor); exceeding it ends the episode as a failure."""
+    torque_limit_nm: float = 1.0
+    """|T| limit (external torque at the sensor origin), N*m (paper: 100 N*cm)."""
+    success_depth_tolerance_m: float = 0.0005
+    """A peg counts as fully inserted within this of the 14.4 mm full depth."""
+    goal_position_tolerance_m: float = 0.0007
+    """Goal reward region: |p - p_goal| below this (and the rotation tolerance)."""
+    goal_rotation_tolerance_rad: float = 0.01
+    """Goal reward region: rotation error below this."""
+    obs_position_scale_m: float = 0.005
+    """Position normalisation of observation and goals."""
+    obs_rotation_scale_rad: float = 0.05
+    """Rotation normalisation of observation and goals."""
+    one_peg: bool = False
+    """Use a single central peg (tests, fast path) instead of the three-peg flange."""
+    time_step_s: float = 0.0005
+    """Contact-cell physics step (perf_probe 4b: <= 0.5 ms, or 1 ms with 200 iterations)."""
+    solver_iterations: int = 50
+    """Contact-cell solver iterations."""
+    admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
+    """The variable admittance controller (K range, virtual mass, damping)."""
+
+    def __post_init__(self) -> None:
+        if self.task not in ("single-tool", "multi-tool"):
+            raise ConfigError(f"task must be 'single-tool' or 'multi-tool', got {self.task!r}")
+        n = self.policy_dt_s / self.control_dt_s
+        if abs(n - round(n)) > 1e-9 or n < 1:
+            raise ConfigError("policy_dt_s must be a whole multiple of control_dt_s")
+        if self.max_episode_steps < 1 or self.n_tools < 1:
+            raise ConfigError("max_episode_steps and n_tools must be >= 1")
+
+
+class SparseGoalReward:
+    """Main-line HER reward r_g (paper Eq. 10, shifted to SB3's convention): 0 inside the goal
+    region, -1 elsewhere. Vectorised over leading batch dimensions. The fuzzy auxiliary reward
+    (Eq. 9, r_f / r_p) is a later addition: pass another object with this call signature."""
+
+    def __init__(self, cfg: ToolAssemblyConfig) -> None:
+        self.pos_tol = cfg.goal_position_tolerance_m / cfg.obs_position_scale_m
+        self.rot_tol = cfg.goal_rotation_tolerance_rad / cfg.obs_rotation_scale_rad
+
+    def __call__(self, achieved_goal: np.ndarray, desired_goal: np.ndarray,
+                 info: Any = None) -> np.ndarray:
+        d = np.asarray(achieved_goal, dtype=np.float64) - np.asarray(desired_goal, dtype=np.float64)
+        dp = np.linalg.norm(d[..., :3], axis=-1)
+        dr = np.linalg.norm(d[..., 3:6], axis=-1)
+        return -((dp > self.pos_tol) | (dr > self.rot_tol)).astype(np.float32)
+
+
+class Backend(Protocol):
+    """What the env needs from the world (in-process simulation or the daemon)."""
+
+    def reset_episode(self, rng: np.random.Generator) -> None: ...
+    def run_policy_step(self, action: np.ndarray) -> dict[str, Any]: ...
+    def close(self) -> None: ...
+
+
+class InProcessBackend:
+    """Contact cell + admittance controller in this process (fast path, no UR10 arm: the
+    admittance command is the flange pose). Built through :func:`make_backend`."""
+
+    def __init__(self, cfg: ToolAssemblyConfig) -> None:
+        from pdlor.kinematics import ToolGeometry
+        from pdlor.sim_hardware.contact_cell import ContactCell, ContactCellConfig, ToolSpec
+
+        self.cfg = cfg
+        tg = ToolGeometry(peg_positions_m=((0.0, 0.0),)) if cfg.one_peg else ToolGeometry()
+        n_tools = cfg.n_tools if cfg.task == "multi-tool" else 1
+        tools = [ToolSpec((i * cfg.rack_spacing_m, 0.0, 0.0)) for i in range(n_tools)]
+        self.cell = ContactCell(tools=tools, tool_geometry=tg, config=ContactCellConfig(
+            time_step_s=cfg.time_step_s, solver_iterations=cfg.solver_iterations))
+        self.nominal_tool = [T.copy() for T in self.cell.T_cell_tool]
+        self.ctrl = AdmittanceController(cfg.admittance)
+        c = self.cell
+        self.wp = WrenchProcessor(WrenchProcessorConfig(
+            payload_mass_kg=c.cfg.payload_mass_kg, payload_com_ft_m=tuple(c._com_link_m),
+            ctrl_position_ft_m=(0.0, 0.0, -c.ft_in_flange_m)))
+        self.n_ctrl = int(round(cfg.policy_dt_s / cfg.control_dt_s))
+        self.n_sub = max(1, int(round(cfg.control_dt_s / c.cfg.time_step_s)))
+        self.tool_index = 0
+        self.T_goal = np.eye(4)
+        self.T_nominal_goal = np.eye(4)
+        self.T_believed = np.eye(4)
+        self.reference_offset_b = np.zeros(3)
+        self.T_start = np.eye(4)
+        self.ref_travel_m = 0.0
+        self.ref_progress_m = 0.0
+
+    def reset_episode(self, rng: np.random.Generator) -> None:
+        cfg, c = self.cfg, self.cell
+        if cfg.task == "multi-tool":
+            self.tool_index = int(rng.integers(len(self.nominal_tool)))
+            T = self.nominal_tool[self.tool_index].copy()
+            dxy = rng.uniform(-cfg.tool_position_jitter_m, cfg.tool_position_jitter_m, 2)
+            yaw = rng.uniform(-cfg.tool_yaw_jitter_rad, cfg.tool_yaw_jitter_rad)
+            Rz = rotvec_to_matrix(np.array([0.0, 0.0, yaw]))
+            T[:3, :3] = Rz @ T[:3, :3]
+            T[:2, 3] += dxy
+            c.set_tool_pose(self.tool_index, T)
+        else:
+            self.tool_index = 0
+        from pdlor.sim_hardware.tool_geometry import T_TOOL_FLANGE_GOAL
+
+        self.T_nominal_goal = self.nominal_tool[self.tool_index] @ T_TOOL_FLANGE_GOAL
+        self.T_goal = c.goal_flange_pose_cell(self.tool_index)
+        # hand-off error of coarse localisation
+        r = cfg.handoff_position_error_m * math.sqrt(rng.uniform())
+        phi = rng.uniform(0, 2 * math.pi)
+        ang = cfg.handoff_orientation_error_rad * rng.uniform()
+        psi = rng.uniform(0, 2 * math.pi)
+        E = np.eye(4)
+        E[:3, :3] = rotvec_to_matrix(ang * np.array([math.cos(psi), math.sin(psi), 0.0]))
+        E[:3, 3] = [r * math.cos(phi), r * math.sin(phi), 0.0]
+        # believed goal: error applied about the goal's flange origin, in cell axes
+        Tb = self.T_goal.copy()
+        Tb[:3, :3] = E[:3, :3] @ Tb[:3, :3]
+        Tb[:3, 3] += E[:3, 3]
+        self.T_believed = Tb
+        z_tool = Tb[:3, 2]  # flange z: the insertion direction
+        T_start = Tb.copy()
+        T_start[:3, 3] -= z_tool * (c.geometry.peg_length_m + cfg.handoff_height_m)
+        # pegs may not start inside material: lift until the lowest tip is above the face
+        tips_depth = self._tip_depths_for(T_start)
+        lift = max(0.0, float(np.max(tips_depth)) + 0.0002)
+        T_start[2, 3] += lift
+        c.reset_flange(T_start, "cell")
+        self.reference_offset_b[:] = 0.0
+        # reference path: from the start pose along z_tool to the believed goal + overtravel
+        self.T_start = T_start
+        self.ref_travel_m = float(z_tool @ (Tb[:3, 3] - T_start[:3, 3])) + cfg.insertion_overtravel_m
+        self.ref_progress_m = 0.0
+        self.ctrl.reset(T_start)
+        self.wp.reset_filter()
+
+    def _tip_depths_for(self, T_cell_flange: np.ndarray) -> np.ndarray:
+        c = self.cell
+        L = c.geometry.peg_length_m
+        local = np.column_stack([c.peg_xy_m, np.full(c.n_pegs, L)])
+        tips = (T_cell_flange[:3, :3] @ local.T).T + T_cell_flange[:3, 3]
+        T = c.T_cell_tool[self.tool_index]
+        return -(T[:3, :3].T @ (tips - T[:3, 3]).T).T[:, 2]
+
+    def _reference(self) -> np.ndarray:
+        T = self.T_start.copy()
+        T[:3, 3] += T[:3, 2] * self.ref_progress_m + self.reference_offset_b
+        return T
+
+    def set_reference_offset(self, offset_b_m: np.ndarray) -> None:
+        """Shift the admittance reference laterally (scripted search policies only), m."""
+        self.reference_offset_b[:] = np.asarray(offset_b_m, dtype=np.float64)
+        self.ctrl.set_reference(self._reference())
+
+    def run_policy_step(self, action: np.ndarray) -> dict[str, Any]:
+        cfg, c, ctrl, wp = self.cfg, self.cell, self.ctrl, self.wp
+        ctrl.set_stiffness_action(action)
+        failed = False
+        peak_f = 0.0
+        peak_t = 0.0
+        sum_fz = 0.0
+        sum_tz = 0.0
+        ext = np.zeros(6)
+        dt = cfg.control_dt_s
+        v_dt = cfg.insertion_speed_m_s * dt
+        for _ in range(self.n_ctrl):
+            if self.ref_progress_m < self.ref_travel_m:
+                self.ref_progress_m = min(self.ref_travel_m, self.ref_progress_m + v_dt)
+                ctrl.set_reference(self._reference())
+            R_ft = c.ft_pose_b()[:3, :3]
+            w_ctrl = wp.process(c.wrench_ft, R_ft, dt)
+            ext = wp.external_ft
+            T_cmd = ctrl.update(w_ctrl, dt)
+            c.set_flange_command(T_cmd, "cell")
+            c.step_physics(self.n_sub)
+            ext = c.wrench_ft - c.payload_weight_ft()
+            if not np.all(np.isfinite(ext)):
+                failed = True
+                break
+            f = float(np.linalg.norm(ext[:3]))
+            t = float(np.linalg.norm(ext[3:]))
+            peak_f, peak_t = max(peak_f, abs(ext[2])), max(peak_t, abs(ext[5]))
+            sum_fz += abs(ext[2])
+            sum_tz += abs(ext[5])
+            if f > cfg.force_limit_n or t > cfg.torque_limit_nm:
+                failed = True
+                break
+        depths = c.peg_depths_m(self.tool_index)
+        full = c.geometry.peg_length_m
+        inserted = bool(np.all(depths > full - cfg.success_depth_tolerance_m))
+        f_now = float(np.linalg.norm(ext[:3]))
+        t_now = float(np.linalg.norm(ext[3:]))
+        success = (not failed and inserted and f_now < cfg.force_limit_n
+                   and t_now < cfg.torque_limit_nm)
+        return {
+            "T_flange": c.flange_pose_cell(), "wrench_ext_ft": ext, "failed": failed,
+            "success": success, "peg_depths_m": depths, "peak_abs_fz_n": peak_f,
+            "peak_abs_tz_nm": peak_t, "mean_abs_fz_n": sum_fz / self.n_ctrl,
+            "mean_abs_tz_nm": sum_tz / self.n_ctrl,
+        }
+
+    def observe(self) -> dict[str, Any]:
+        c = self.cell
+        return {"T_flange": c.flange_pose_cell(), "wrench_ext_ft": c.wrench_ft - c.payload_weight_ft()}
+
+    def close(self) -> None:
+        self.cell.close()
+
+
+def make_backend(cfg: ToolAssemblyConfig, backend: str) -> InProcessBackend:
+    """The env's only way to the simulator (layer rule: learning reaches sim through a factory)."""
+    if backend == "inprocess":
+        return InProcessBackend(cfg)
+    if backend == "daemon":
+        raise NotImplementedError(
+            "backend='daemon' (hardware-in-the-loop through pdlor.client.RobotClient.step in "
+            "lockstep) is not wired yet: it needs the daemon to host the contact cell in its "
+            "SimWorld, an episode-reset command that places the flange at the hand-off pose and "
+            "a stiffness-action command; use backend='inprocess'")
+    raise ConfigError(f"backend must be 'inprocess' or 'daemon', got {backend!r}")
+
+
+class ToolAssemblyEnv(gym.Env):
+    """``pdlor/ToolAssembly-v0``; see the module docstring for spaces, units and frames."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, task: Task = "single-tool", backend: str = "inprocess",
+                 config: ToolAssemblyConfig | None = None, reward_fn: Any = None,
+                 **overrides: Any) -> None:
+        base = config or ToolAssemblyConfig()
+        import dataclasses
+
+        self.cfg = dataclasses.replace(base, task=task, **overrides)
+        self.backend = make_backend(self.cfg, backend)
+        self.reward_fn = reward_fn or SparseGoalReward(self.cfg)
+        self.observation_space = spaces.Dict({
+            "observation": spaces.Box(-10.0, 10.0, (12,), np.float32),
+            "achieved_goal": spaces.Box(-10.0, 10.0, (6,), np.float32),
+            "desired_goal": spaces.Box(-10.0, 10.0, (6,), np.float32),
+        })
+        self.action_space = spaces.Box(0.0, 1.0, (6,), np.float32)
+        self._steps = 0
+        self._stats = _EpisodeStats()
+
+    # -------------------------------------------------------------- helpers
+    def _pose6(self, T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+        c = self.cfg
+        dp = (T[:3, 3] - T_ref[:3, 3]) / c.obs_position_scale_m
+        dr = matrix_to_rotvec(T[:3, :3] @ T_ref[:3, :3].T) / c.obs_rotation_scale_rad
+        return np.concatenate([dp, dr])
+
+    def _obs(self, T_flange: np.ndarray, ext: np.ndarray) -> dict[str, np.ndarray]:
+        b, c = self.backend, self.cfg
+        err = self._pose6(T_flange, b.T_goal)
+        w = np.concatenate([ext[:3] / c.force_limit_n, ext[3:] / c.torque_limit_nm])
+        obs = np.clip(np.concatenate([err, w]), -10, 10).astype(np.float32)
+        ag = np.clip(self._pose6(T_flange, b.T_nominal_goal), -10, 10).astype(np.float32)
+        dg = np.clip(self._pose6(b.T_goal, b.T_nominal_goal), -10, 10).astype(np.float32)
+        return {"observation": obs, "achieved_goal": ag, "desired_goal": dg}
+
+    # -------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.backend.reset_episode(self.np_random)
+        self._steps = 0
+        self._stats = _EpisodeStats()
+        o = self.backend.observe()
+        obs = self._obs(o["T_flange"], o["wrench_ext_ft"])
+        return obs, {"tool_index": self.backend.tool_index, "is_success": False}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(6), 0.0, 1.0)
+        r = self.backend.run_policy_step(a)
+        self._steps += 1
+        obs = self._obs(r["T_flange"], r["wrench_ext_ft"])
+        s = self._stats
+        s.add(r)
+        success, failed = bool(r["success"]), bool(r["failed"])
+        info = {
+            "is_success": success, "failure": failed, "tool_index": self.backend.tool_index,
+            "peg_depths_m": r["peg_depths_m"],
+        }
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        s.ret += reward
+        terminated = success or failed
+        truncated = (not terminated) and self._steps >= self.cfg.max_episode_steps
+        if terminated or truncated:
+            info["episode_stats"] = s.summary(success, failed, self._steps)
+        return obs, reward, terminated, truncated, info
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        return self.reward_fn(achieved_goal, desired_goal, info)
+
+    def set_reference_offset(self, offset_b_m: np.ndarray) -> None:
+        """Scripted policies only (not part of the action space): lateral shift of the admittance
+        reference in the cell/base axes, m."""
+        self.backend.set_reference_offset(offset_b_m)
+
+    def close(self) -> None:
+        self.backend.close()
+
+
+class _EpisodeStats:
+    def __init__(self) -> None:
+        self.ret = 0.0
+        self.sum_fz = 0.0
+        self.sum_tz = 0.0
+        self.peak_fz = 0.0
+        self.peak_tz = 0.0
+        self.n = 0
+
+    def add(self, r: dict[str, Any]) -> None:
+        self.sum_fz += r["mean_abs_fz_n"]
+        self.sum_tz += r["mean_abs_tz_nm"]
+        self.peak_fz = max(self.peak_fz, r["peak_abs_fz_n"])
+        self.peak_tz = max(self.peak_tz, r["peak_abs_tz_nm"])
+        self.n += 1
+
+    def summary(self, success: bool, failed: bool, steps: int) -> dict[str, float]:
+        n = max(self.n, 1)
+        return {"success": float(success), "failure": float(failed), "return": self.ret,
+                "steps": float(steps), "mean_abs_fz_n": self.sum_fz / n,
+                "peak_abs_fz_n": self.peak_fz, "mean_abs_tz_nm": self.sum_tz / n,
+                "peak_abs_tz_nm": self.peak_tz}

@@ -1,0 +1,72 @@
+"""Evaluate a reference policy on ``pdlor/ToolAssembly-v0``.
+
+``python -m pdlor.learning.evaluate --task single-tool --policy spiral --episodes 200 --seed 0``
+prints the success rate, failure rate, mean return and mean/peak |Fz| (N) and |Tz| (N*m);
+episode ``i`` is reset with seed ``seed + i``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def evaluate(task: str, policy_name: str, episodes: int, seed: int, **env_kwargs) -> dict:
+    import gymnasium as gym
+
+    import pdlor.learning  # noqa: F401  (registers the env)
+    from pdlor.learning.reference_policies import make_policy
+
+    env = gym.make("pdlor/ToolAssembly-v0", task=task, **env_kwargs)
+    policy = make_policy(policy_name)
+    stats = []
+    t0 = time.perf_counter()
+    steps = 0
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        policy.reset()
+        while True:
+            obs, _, term, trunc, info = env.step(policy(obs, env))
+            steps += 1
+            if term or trunc:
+                stats.append(info["episode_stats"])
+                break
+    wall = time.perf_counter() - t0
+    env.close()
+    agg = {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+    return {
+        "task": task, "policy": policy_name, "episodes": episodes, "seed": seed,
+        "success_rate": agg["success"], "failure_rate": agg["failure"],
+        "mean_return": agg["return"], "mean_steps": agg["steps"],
+        "mean_abs_fz_n": agg["mean_abs_fz_n"], "mean_peak_abs_fz_n": agg["peak_abs_fz_n"],
+        "mean_abs_tz_nm": agg["mean_abs_tz_nm"], "mean_peak_abs_tz_nm": agg["peak_abs_tz_nm"],
+        "policy_steps_per_s": steps / wall, "wall_s": wall,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m pdlor.learning.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", choices=["single-tool", "multi-tool"], default="single-tool")
+    p.add_argument("--policy", default="spiral",
+                   help="spiral | fixed-low | fixed-mid | fixed-high")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--one-peg", action="store_true", help="single central peg (fast variant)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    a = p.parse_args(argv)
+    r = evaluate(a.task, a.policy, a.episodes, a.seed, one_peg=a.one_peg)
+    if a.json:
+        print(json.dumps(r))
+    else:
+        for k, v in r.items():
+            print(f"{k:22s} {v:.4g}" if isinstance(v, float) else f"{k:22s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""pdlor/ToolAssembly-v0: registration, spaces, seeding, termination semantics, HER reward."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import pdlor.learning  # noqa: F401  (registers the env)
+from pdlor.learning.envs.tool_assembly import SparseGoalReward, ToolAssemblyConfig, ToolAssemblyEnv
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("pdlor/ToolAssembly-v0", task="single-tool", one_peg=True)
+    yield e
+    e.close()
+
+
+def test_registered_and_spaces(env):
+    assert pdlor.learning.ENV_ID in gym.registry
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+    assert obs["observation"].shape == (12,) and obs["observation"].dtype == np.float32
+    assert env.observation_space.contains(obs)
+    assert env.action_space.shape == (6,)
+    assert float(env.action_space.low.min()) == 0.0 and float(env.action_space.high.max()) == 1.0
+
+
+@pytest.mark.slow
+def test_gymnasium_and_sb3_env_checkers():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    e = ToolAssemblyEnv(one_peg=True)
+    try:
+        check_env(e, skip_render_check=True)
+        sb3_check(e, warn=True)
+    finally:
+        e.close()
+
+
+def test_seeding_is_reproducible(env):
+    a, _ = env.reset(seed=42)
+    b, _ = env.reset(seed=42)
+    c, _ = env.reset(seed=43)
+    for k in a:
+        assert np.array_equal(a[k], b[k])
+    assert not np.array_equal(a["observation"], c["observation"])
+
+
+def test_handoff_error_within_configured_bounds(env):
+    cfg = env.unwrapped.cfg
+    for s in range(10):
+        obs, _ = env.reset(seed=s)
+        err = obs["observation"]
+        dxy = np.linalg.norm(err[:2]) * cfg.obs_position_scale_m
+        rot = np.linalg.norm(err[3:6]) * cfg.obs_rotation_scale_rad
+        assert dxy <= cfg.handoff_position_error_m + 2 * 0.0144 * math.sin(rot) + 1e-6
+        assert rot <= cfg.handoff_orientation_error_rad + 1e-9
+        # pegs start above the face, never inside material
+        assert np.all(env.unwrapped.backend.cell.peg_depths_m(0) < 0.0)
+
+
+def test_compute_reward_vectorised_and_consistent():
+    cfg = ToolAssemblyConfig()
+    r = SparseGoalReward(cfg)
+    g = np.zeros((5, 6))
+    a = np.zeros((5, 6))
+    a[1, 0] = 2 * cfg.goal_position_tolerance_m / cfg.obs_position_scale_m
+    a[2, 4] = 2 * cfg.goal_rotation_tolerance_rad / cfg.obs_rotation_scale_rad
+    out = r(a, g, [{}] * 5)
+    assert out.shape == (5,)
+    assert list(out) == [0.0, -1.0, -1.0, 0.0, 0.0]
+
+
+@pytest.mark.slow
+def test_aligned_episode_succeeds_and_misaligned_truncates_not_terminates():
+    # no hand-off error: the fixed-stiffness drive inserts every peg -> terminated with success
+    e = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.0,
+                        handoff_orientation_error_rad=0.0)
+    try:
+        obs, _ = e.reset(seed=0)
+        a = np.array([0.1, 0.1, 0.5, 0.0, 0.0, 0.0], np.float32)
+        for _ in range(e.cfg.max_episode_steps):
+            obs, rew, term, trunc, info = e.step(a)
+            if term or trunc:
+                break
+        assert term and not trunc and info["is_success"]
+        assert rew == 0.0 and e.compute_reward(obs["achieved_goal"], obs["desired_goal"], info) == 0.0
+        st = info["episode_stats"]
+        assert st["success"] == 1.0 and st["peak_abs_fz_n"] < 100.0
+        assert np.all(info["peg_depths_m"] > 0.0144 - e.cfg.success_depth_tolerance_m)
+    finally:
+        e.close()
+    # 1.5 mm offset (beyond clearance, no chamfer), 10 steps: blocked, truncated not terminated
+    e = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.0015,
+                        handoff_orientation_error_rad=0.0, max_episode_steps=10)
+    try:
+        e.reset(seed=3)
+        for _ in range(10):
+            obs, rew, term, trunc, info = e.step(np.full(6, 0.5, np.float32))
+            if term or trunc:
+                break
+        assert trunc and not term and not info["is_success"] and rew == -1.0
+        assert "episode_stats" in info
+    finally:
+        e.close()
+
+
+@pytest.mark.slow
+def test_force_limit_breach_terminates_as_failure():
+    # a very low force limit: the first contact breaches it
+    e = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.0015,
+                        handoff_orientation_error_rad=0.0, force_limit_n=5.0)
+    try:
+        e.reset(seed=1)
+        for _ in range(100):
+            _, rew, term, trunc, info = e.step(np.ones(6, np.float32))
+            if term or trunc:
+                break
+        assert term and info["failure"] and not info["is_success"]
+    finally:
+        e.close()
+
+
+def test_multi_tool_randomises_tool_and_pose():
+    e = ToolAssemblyEnv(task="multi-tool", one_peg=True)
+    try:
+        seen = set()
+        goals = []
+        for s in range(8):
+            _, info = e.reset(seed=s)
+            seen.add(info["tool_index"])
+            goals.append(e.backend.T_goal[:3, 3].copy())
+        assert len(seen) > 1
+        assert np.std(np.asarray(goals)[:, 1]) > 1e-4
+    finally:
+        e.close()
+
+
+def test_daemon_backend_seam_is_explicit():
+    with pytest.raises(NotImplementedError, match="daemon"):
+        ToolAssemblyEnv(backend="daemon")
