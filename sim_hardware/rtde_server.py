@@ -1,0 +1,443 @@
+"""RTDE server (port 30004) of the simulated UR controller, protocol version 2.
+
+Per connection: one reader thread answers every request with exactly one reply (clients block
+on it), keeps that connection's output recipe and its input recipes (ids 1, 2, 3 ... in the
+order they were accepted, per connection), and applies ``U`` packages to the controller's
+inputs. After ``S`` the reply goes out first, then a stream thread sends one ``U`` package per
+due controller cycle (``control_hz / frequency`` cycles apart, so 500 Hz sends every 2 ms
+cycle). If the controller cycle stalls, the stream keeps sending the last state every
+``stale_resend_s`` so that no client ever sees a 2.5 s gap (SDU's ur_rtde disconnects then).
+
+Input ownership is server-wide: a field that one connection has in an accepted input recipe is
+``IN_USE`` for every other connection until the owner disconnects. Fields may overlap between
+recipes of the same connection.
+
+Malformed input never closes a connection when the framing survives it: a ``U`` package of the
+wrong length or for an unknown recipe is dropped and counted (:attr:`RtdeServer.stats`);
+requests with a malformed payload are answered with a refusal. Only a size field below 3 (the
+stream cannot be framed any more) closes the connection.
+
+The server depends only on :class:`RtdeBackend`, which the simulated controller implements.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from pdlor.drivers import rtde_codec as rc
+from pdlor.errors import ProtocolError
+
+log = logging.getLogger(__name__)
+
+Snapshot = dict
+"""One controller cycle's readable state: field name -> value, plus the register arrays under
+``_out_int``, ``_out_double``, ``_out_bits``, ``_in_int``, ``_in_double``, ``_in_bits`` and the
+cycle counter under ``_cycle``."""
+
+_ARRAY_FIELDS = {
+    ("output", "int"): "_out_int",
+    ("output", "double"): "_out_double",
+    ("output", "bit"): "_out_bits",
+    ("input", "int"): "_in_int",
+    ("input", "double"): "_in_double",
+    ("input", "bit"): "_in_bits",
+}
+
+
+class RtdeBackend(Protocol):
+    """What the RTDE server needs from a controller."""
+
+    version: rc.ControllerVersion
+    control_hz: float
+
+    def wait_cycle(self, cycle: int, timeout_s: float) -> tuple[Snapshot, bool]:
+        """Snapshot of cycle ``>= cycle``; on timeout the latest one. Returns (snapshot, fresh)."""
+
+    def apply_inputs(self, setters: Sequence[tuple[str, int]], values: Sequence[object]) -> None:
+        """Write one decoded input recipe (``setters`` from :func:`compile_input_setters`)."""
+
+
+def compile_output_getters(names: Sequence[str], types: Sequence[str]) -> list[tuple[str, int, int]]:
+    """Per field ``(snapshot key, array index or -1, width)`` for fast flattening."""
+    out = []
+    for n, t in zip(names, types, strict=True):
+        width = rc.TYPE_FORMATS[t][1]
+        m = rc._REGISTER.match(n)
+        if m is not None:
+            idx = int(m.group(3)) - (64 if m.group(2) == "bit" else 0)
+            out.append((_ARRAY_FIELDS[(m.group(1), m.group(2))], idx, width))
+        else:
+            out.append((n, -1, width))
+    return out
+
+
+def compile_input_setters(names: Sequence[str]) -> list[tuple[str, int]]:
+    """Per input field ``(kind, index)``: kind ``int``/``double``/``bit`` (register arrays) or
+    ``other`` with index -1 (named input)."""
+    out = []
+    for n in names:
+        m = rc._REGISTER.match(n)
+        if m is not None and m.group(1) == "input":
+            idx = int(m.group(3)) - (64 if m.group(2) == "bit" else 0)
+            out.append((m.group(2), idx))
+        else:
+            out.append(("other:" + n, -1))
+    return out
+
+
+def flatten_snapshot(snap: Snapshot, getters: Sequence[tuple[str, int, int]]) -> list:
+    flat: list = []
+    append, extend = flat.append, flat.extend
+    for key, idx, width in getters:
+        v = snap[key] if idx < 0 else snap[key][idx]
+        if width == 1:
+            append(v)
+        else:
+            extend(v)
+    return flat
+
+
+@dataclass
+class ServerStats:
+    """Counters for tests and diagnostics."""
+
+    connections: int = 0
+    dropped_data_packages: int = 0
+    unknown_packages: int = 0
+    refused_requests: int = 0
+    in_use_refusals: int = 0
+    last_drop_reason: str = ""
+
+
+@dataclass
+class _InputRecipe:
+    recipe: rc.Recipe
+    setters: list[tuple[str, int]]
+
+
+@dataclass
+class _Connection:
+    sock: socket.socket
+    peer: str
+    send_lock: threading.Lock = field(default_factory=threading.Lock)
+    protocol_version: int = 0
+    output: rc.Recipe | None = None
+    output_getters: list[tuple[str, int, int]] = field(default_factory=list)
+    frequency_hz: float = 0.0
+    inputs: dict[int, _InputRecipe] = field(default_factory=dict)
+    next_input_id: int = 1
+    owned: set[str] = field(default_factory=set)
+    stream_thread: threading.Thread | None = None
+    stream_stop: threading.Event = field(default_factory=threading.Event)
+    closed: bool = False
+
+    def send(self, data: bytes) -> None:
+        with self.send_lock:
+            self.sock.sendall(data)
+
+
+class RtdeServer:
+    """TCP RTDE server. ``start()`` binds and serves in background threads; ``stop()`` closes
+    every connection and joins the threads."""
+
+    def __init__(self, backend: RtdeBackend, host: str = "127.0.0.1", port: int = 30004, *,
+                 max_frequency_hz: float | None = None, stale_resend_s: float = 0.1) -> None:
+        self.backend = backend
+        self.host = host
+        self.port = port
+        self.max_frequency_hz = float(max_frequency_hz or (500.0 if backend.version.major > 3 else 125.0))
+        self.stale_resend_s = float(stale_resend_s)
+        self.stats = ServerStats()
+        self._lock = threading.Lock()
+        self._owners: dict[str, _Connection] = {}
+        self._conns: list[_Connection] = []
+        self._listener: socket.socket | None = None
+        self._accept_thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
+        self._running = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((self.host, self.port))
+        except OSError:
+            s.close()
+            raise
+        s.listen(16)
+        self.port = s.getsockname()[1]
+        self._listener = s
+        self._running = True
+        self._accept_thread = threading.Thread(target=self._accept_loop, name=f"rtde-accept:{self.port}", daemon=True)
+        self._accept_thread.start()
+
+    def stop(self) -> None:
+        self._running = False
+        if self._listener is not None:
+            try:
+                self._listener.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._listener.close()
+        with self._lock:
+            conns = list(self._conns)
+        for c in conns:
+            self._close(c)
+        if self._accept_thread is not None:
+            self._accept_thread.join(2.0)
+        for t in list(self._threads):
+            t.join(2.0)
+
+    @property
+    def owners(self) -> dict[str, str]:
+        """Input field -> peer address of the connection that owns it (a copy)."""
+        with self._lock:
+            return {k: c.peer for k, c in self._owners.items()}
+
+    @property
+    def connection_count(self) -> int:
+        with self._lock:
+            return len(self._conns)
+
+    # ------------------------------------------------------------------ connections
+
+    def _accept_loop(self) -> None:
+        assert self._listener is not None
+        while self._running:
+            try:
+                sock, addr = self._listener.accept()
+            except OSError:
+                return
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn = _Connection(sock, f"{addr[0]}:{addr[1]}")
+            with self._lock:
+                self._conns.append(conn)
+                self.stats.connections += 1
+            t = threading.Thread(target=self._serve, args=(conn,), name=f"rtde-conn:{conn.peer}", daemon=True)
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+            t.start()
+
+    def _close(self, conn: _Connection) -> None:
+        with self._lock:
+            if conn.closed:
+                return
+            conn.closed = True
+            for name in conn.owned:
+                if self._owners.get(name) is conn:
+                    del self._owners[name]
+            conn.owned.clear()
+            if conn in self._conns:
+                self._conns.remove(conn)
+        conn.stream_stop.set()
+        try:
+            conn.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        conn.sock.close()
+        t = conn.stream_thread
+        if t is not None and t is not threading.current_thread():
+            t.join(1.0)
+
+    def _serve(self, conn: _Connection) -> None:
+        reader = rc.PackageReader()
+        try:
+            while self._running and not conn.closed:
+                data = conn.sock.recv(65536)
+                if not data:
+                    break
+                for ptype, payload in reader.feed(data):
+                    self._handle(conn, ptype, payload)
+        except ProtocolError as e:
+            log.warning("rtde %s: unframeable stream, closing: %s", conn.peer, e)
+        except OSError:
+            pass
+        finally:
+            self._close(conn)
+
+    # ------------------------------------------------------------------ requests
+
+    def _handle(self, conn: _Connection, ptype: int, payload: bytes) -> None:
+        P = rc.PackageType
+        if ptype == P.DATA_PACKAGE:
+            self._on_data(conn, payload)
+        elif ptype == P.REQUEST_PROTOCOL_VERSION:
+            try:
+                v = rc.decode_request_protocol_version(payload)
+            except ProtocolError:
+                v = -1
+            ok = v == rc.PROTOCOL_VERSION
+            if ok:
+                conn.protocol_version = v
+            else:
+                self.stats.refused_requests += 1
+            conn.send(rc.encode_accepted(P.REQUEST_PROTOCOL_VERSION, ok))
+        elif ptype == P.GET_URCONTROL_VERSION:
+            conn.send(rc.encode_urcontrol_version(self.backend.version))
+        elif ptype == P.CONTROL_PACKAGE_SETUP_OUTPUTS:
+            self._on_setup_outputs(conn, payload)
+        elif ptype == P.CONTROL_PACKAGE_SETUP_INPUTS:
+            self._on_setup_inputs(conn, payload)
+        elif ptype == P.CONTROL_PACKAGE_START:
+            conn.send(rc.encode_accepted(P.CONTROL_PACKAGE_START, self._start_stream(conn)))
+        elif ptype == P.CONTROL_PACKAGE_PAUSE:
+            self._stop_stream(conn)
+            conn.send(rc.encode_accepted(P.CONTROL_PACKAGE_PAUSE, True))
+        elif ptype == P.TEXT_MESSAGE:
+            try:
+                m = rc.decode_text_message(payload)
+                log.info("rtde %s says [%s] %s: %s", conn.peer, m.level.name, m.source, m.message)
+            except ProtocolError:
+                self.stats.unknown_packages += 1
+        else:
+            self.stats.unknown_packages += 1
+            log.debug("rtde %s: ignored package type %d (%d bytes)", conn.peer, ptype, len(payload))
+
+    def _on_setup_outputs(self, conn: _Connection, payload: bytes) -> None:
+        P = rc.PackageType.CONTROL_PACKAGE_SETUP_OUTPUTS
+        try:
+            freq, names = rc.decode_setup_outputs(payload)
+        except ProtocolError as e:
+            self.stats.refused_requests += 1
+            log.warning("rtde %s: bad output setup: %s", conn.peer, e)
+            conn.send(rc.encode_setup_reply(P, 0, []))
+            return
+        version = self.backend.version
+        types = [rc.output_field_type(n, version) or rc.NOT_FOUND for n in names]
+        if not names or rc.NOT_FOUND in types:
+            self.stats.refused_requests += 1
+            conn.send(rc.encode_setup_reply(P, 0, types))
+            return
+        if not (math.isfinite(freq) and 0.0 < freq <= self.max_frequency_hz):
+            freq = self.max_frequency_hz
+        was_streaming = conn.stream_thread is not None
+        if was_streaming:
+            self._stop_stream(conn)
+        conn.output = rc.Recipe(1, tuple(names), tuple(types))
+        conn.output_getters = compile_output_getters(names, types)
+        conn.frequency_hz = freq
+        conn.send(rc.encode_setup_reply(P, 1, types))
+        if was_streaming:
+            self._start_stream(conn)
+
+    def _on_setup_inputs(self, conn: _Connection, payload: bytes) -> None:
+        P = rc.PackageType.CONTROL_PACKAGE_SETUP_INPUTS
+        try:
+            names = rc.decode_setup_inputs(payload)
+        except ProtocolError:
+            names = []
+        with self._lock:
+            types = []
+            for n in names:
+                t = rc.input_field_type(n)
+                if t is None:
+                    types.append(rc.NOT_FOUND)
+                elif self._owners.get(n, conn) is not conn:
+                    types.append(rc.IN_USE)
+                else:
+                    types.append(t)
+            ok = bool(names) and rc.NOT_FOUND not in types and rc.IN_USE not in types
+            if ok:
+                for n in names:
+                    self._owners[n] = conn
+                    conn.owned.add(n)
+        if not ok:
+            self.stats.refused_requests += 1
+            if rc.IN_USE in types:
+                self.stats.in_use_refusals += 1
+            conn.send(rc.encode_setup_reply(P, 0, types))
+            return
+        rid = conn.next_input_id
+        conn.next_input_id += 1
+        if rid > 255:
+            conn.send(rc.encode_setup_reply(P, 0, types))
+            return
+        recipe = rc.Recipe(rid, tuple(names), tuple(types))
+        conn.inputs[rid] = _InputRecipe(recipe, compile_input_setters(names))
+        conn.send(rc.encode_setup_reply(P, rid, types))
+
+    def _drop(self, conn: _Connection, reason: str) -> None:
+        self.stats.dropped_data_packages += 1
+        self.stats.last_drop_reason = reason
+        if self.stats.dropped_data_packages <= 20 or self.stats.dropped_data_packages % 1000 == 0:
+            log.warning("rtde %s: dropped data package (%s)", conn.peer, reason)
+
+    def _on_data(self, conn: _Connection, payload: bytes) -> None:
+        if not payload:
+            self._drop(conn, "empty data package")
+            return
+        rid = payload[0]
+        entry = conn.inputs.get(rid)
+        if entry is None:
+            self._drop(conn, f"unknown input recipe {rid}")
+            return
+        r = entry.recipe
+        if len(payload) != r.payload_size:
+            self._drop(conn, f"recipe {rid}: expected {r.payload_size} bytes, got {len(payload)}")
+            return
+        flat = r.struct.unpack(payload)
+        values: list[object] = []
+        i = 1
+        for w in r.widths:
+            values.append(flat[i] if w == 1 else flat[i: i + w])
+            i += w
+        self.backend.apply_inputs(entry.setters, values)
+
+    # ------------------------------------------------------------------ streaming
+
+    def _start_stream(self, conn: _Connection) -> bool:
+        if conn.output is None:
+            return False
+        if conn.stream_thread is not None:
+            return True
+        conn.stream_stop.clear()
+        t = threading.Thread(target=self._stream, args=(conn,), name=f"rtde-stream:{conn.peer}", daemon=True)
+        conn.stream_thread = t
+        t.start()
+        return True
+
+    def _stop_stream(self, conn: _Connection) -> None:
+        t = conn.stream_thread
+        if t is None:
+            return
+        conn.stream_stop.set()
+        if t is not threading.current_thread():
+            t.join(1.0)
+        conn.stream_thread = None
+
+    def _stream(self, conn: _Connection) -> None:
+        recipe = conn.output
+        getters = conn.output_getters
+        assert recipe is not None
+        backend = self.backend
+        step = backend.control_hz / conn.frequency_hz  # controller cycles per package
+        snap, _ = backend.wait_cycle(0, 0.0)
+        target = float(snap["_cycle"]) + step
+        stop = conn.stream_stop
+        stale = self.stale_resend_s
+        while not stop.is_set():
+            snap, fresh = backend.wait_cycle(math.ceil(target - 1e-9), stale)
+            if stop.is_set():
+                break
+            try:
+                pkg = recipe.pack_flat(flatten_snapshot(snap, getters))
+                conn.send(pkg)
+            except OSError:
+                break
+            except Exception:  # noqa: BLE001 - a bad value must not kill the stream silently
+                log.exception("rtde %s: cannot pack the output recipe", conn.peer)
+                break
+            if fresh:
+                target += step
+                c = snap["_cycle"]
+                if target <= c:  # fell behind (slow client or machine): skip, send the newest
+                    target = c + step
+        if not stop.is_set():
+            self._close(conn)

@@ -1,0 +1,215 @@
+"""Dashboard server (port 29999) of the simulated UR controller: one text line in, one out.
+
+The replies follow UR's documented dashboard strings for PolyScope 5 (the ones SDU's ur_rtde
+parses are exact: ``PolyscopeVersion`` carries a dotted four-part version, ``get serial number``
+is digits only, ``is in remote control`` contains ``true``, ``stop`` answers ``Stopped``,
+``unlock protective stop`` answers ``Protective stop releasing``). Commands that change state
+go to the controller through :class:`DashboardBackend`.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from typing import Protocol
+
+log = logging.getLogger(__name__)
+
+WELCOME = "Connected: Universal Robots Dashboard Server"
+
+ROBOT_MODE_NAMES = {
+    -1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
+    4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE",
+}
+SAFETY_STATUS_NAMES = {
+    1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
+    6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
+    10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE", 12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
+    13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
+}
+
+
+class DashboardBackend(Protocol):
+    polyscope_version: str
+    serial_number: str
+    robot_model: str
+    remote_control: bool
+
+    @property
+    def robot_mode(self) -> int: ...
+    @property
+    def safety_mode(self) -> int: ...
+    @property
+    def program_running(self) -> bool: ...
+    @property
+    def program_name(self) -> str: ...
+
+    def dashboard_stop(self) -> bool: ...
+    def dashboard_pause(self) -> bool: ...
+    def dashboard_play(self) -> bool: ...
+    def power_on(self) -> bool: ...
+    def power_off(self) -> bool: ...
+    def brake_release(self) -> bool: ...
+    def unlock_protective_stop(self) -> tuple[bool, str]: ...
+    def restart_safety(self) -> bool: ...
+
+
+def reply_for(backend: DashboardBackend, line: str) -> tuple[str, bool]:
+    """Reply text for one command line and whether to close the connection afterwards."""
+    cmd = line.strip()
+    low = cmd.lower()
+    b = backend
+    if low == "polyscopeversion":
+        return f"URSoftware {b.polyscope_version} (Jan 01 2024)", False
+    if low == "version":
+        return b.polyscope_version, False
+    if low == "get serial number":
+        return b.serial_number, False
+    if low == "get robot model":
+        return b.robot_model, False
+    if low == "is in remote control":
+        return "true" if b.remote_control else "false", False
+    if low == "robotmode":
+        return f"Robotmode: {ROBOT_MODE_NAMES.get(b.robot_mode, 'UNKNOWN')}", False
+    if low == "safetystatus":
+        return f"Safetystatus: {SAFETY_STATUS_NAMES.get(b.safety_mode, 'UNDEFINED_SAFETY_MODE')}", False
+    if low == "safetymode":
+        return f"Safetymode: {SAFETY_STATUS_NAMES.get(b.safety_mode, 'UNDEFINED_SAFETY_MODE')}", False
+    if low == "running":
+        return f"Program running: {'true' if b.program_running else 'false'}", False
+    if low == "programstate":
+        state = "PLAYING" if b.program_running else "STOPPED"
+        return f"{state} {b.program_name or '<unnamed>'}", False
+    if low == "get loaded program":
+        return "No program loaded", False
+    if low == "isprogramsaved":
+        return "false <unnamed>", False
+    if low == "stop":
+        return ("Stopped" if b.dashboard_stop() else "Failed to execute: stop"), False
+    if low == "pause":
+        return ("Pausing program" if b.dashboard_pause() else "Failed to execute: pause"), False
+    if low == "play":
+        return ("Starting program" if b.dashboard_play() else "Failed to execute: play"), False
+    if low == "power on":
+        return ("Powering on" if b.power_on() else "Failed to execute: power on"), False
+    if low == "power off":
+        return ("Powering off" if b.power_off() else "Failed to execute: power off"), False
+    if low == "brake release":
+        return ("Brake releasing" if b.brake_release() else "Failed to execute: brake release"), False
+    if low == "unlock protective stop":
+        ok, why = b.unlock_protective_stop()
+        return ("Protective stop releasing" if ok else why), False
+    if low == "close safety popup":
+        return "closing safety popup", False
+    if low == "close popup":
+        return "closing popup", False
+    if low.startswith("popup "):
+        return "showing popup", False
+    if low == "restart safety":
+        return ("Restarting safety" if b.restart_safety() else "Failed to execute: restart safety"), False
+    if low.startswith("addtolog"):
+        return ("Added log message" if cmd[8:].strip() else "No log message to add"), False
+    if low.startswith("load "):
+        return f"File not found: {cmd[5:].strip()}", False
+    if low == "quit":
+        return "Disconnected", True
+    return f"could not understand: '{cmd}'", False
+
+
+class DashboardServer:
+    """Line-oriented TCP server; one thread per client."""
+
+    def __init__(self, backend: DashboardBackend, host: str = "127.0.0.1", port: int = 29999) -> None:
+        self.backend = backend
+        self.host = host
+        self.port = port
+        self._listener: socket.socket | None = None
+        self._running = False
+        self._threads: list[threading.Thread] = []
+        self._socks: set[socket.socket] = set()
+        self._lock = threading.Lock()
+        self.commands: list[str] = []
+        """Every command line received (for tests and diagnostics; bounded to the last 1000)."""
+
+    def start(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((self.host, self.port))
+        except OSError:
+            s.close()
+            raise
+        s.listen(8)
+        self.port = s.getsockname()[1]
+        self._listener = s
+        self._running = True
+        t = threading.Thread(target=self._accept_loop, name=f"dashboard:{self.port}", daemon=True)
+        self._threads.append(t)
+        t.start()
+
+    def stop(self) -> None:
+        self._running = False
+        if self._listener is not None:
+            try:
+                self._listener.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._listener.close()
+        with self._lock:
+            socks = list(self._socks)
+        for s in socks:
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            s.close()
+        for t in self._threads:
+            t.join(2.0)
+
+    def _accept_loop(self) -> None:
+        assert self._listener is not None
+        while self._running:
+            try:
+                sock, _ = self._listener.accept()
+            except OSError:
+                return
+            with self._lock:
+                self._socks.add(sock)
+            t = threading.Thread(target=self._serve, args=(sock,), name="dashboard-conn", daemon=True)
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+            t.start()
+
+    def _serve(self, sock: socket.socket) -> None:
+        buf = b""
+        try:
+            sock.sendall((WELCOME + "\n").encode())
+            while self._running:
+                data = sock.recv(4096)
+                if not data:
+                    break
+                buf += data
+                while b"\n" in buf:
+                    raw, buf = buf.split(b"\n", 1)
+                    line = raw.decode("utf-8", "replace").strip("\r")
+                    if not line.strip():
+                        continue
+                    self.commands.append(line)
+                    del self.commands[:-1000]
+                    try:
+                        reply, close = reply_for(self.backend, line)
+                    except Exception as e:  # noqa: BLE001 - never kill the server on one command
+                        log.exception("dashboard: %r failed", line)
+                        reply, close = f"Failed to execute: {line} ({e})", False
+                    sock.sendall((reply + "\n").encode())
+                    if close:
+                        return
+        except OSError:
+            pass
+        finally:
+            with self._lock:
+                self._socks.discard(sock)
+            try:
+                sock.close()
+            except OSError:
+                pass
