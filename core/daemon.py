@@ -1,0 +1,611 @@
+"""``pdlor daemon``: the robot daemon. One process per arm; a Zenoh peer that owns the one
+fixed-rate control loop (:mod:`pdlor.robot_loop`) and the key space ``pdlor/<robot_id>/...``
+(:mod:`pdlor.messages`).
+
+Clock modes
+-----------
+* ``realtime``: the loop runs at ``rate_hz`` against the wall clock with absolute deadlines
+  (sleep to ``spin_s`` before the deadline, then spin); a tick that ends after the next
+  deadline counts as missed, and after more than a whole period late the schedule is
+  re-anchored (no burst of catch-up ticks). In simulation every tick advances the world by one
+  control period, so simulated time follows the wall clock as long as no deadline is missed.
+  Camera frames are rendered in their own thread at ``camera_rate_hz``.
+* ``lockstep``: nothing moves until a client asks: a ``step`` query carries a tick count and
+  optionally one command, and is answered with the state after the ticks. Commands put on the
+  command keys in between are applied at the next tick. Camera frames are rendered when a step
+  asks for one (``request``), every 1/``camera_rate_hz`` of simulated time (``cadence``) or
+  never (``off``). The ticks of a step request keep the command watchdog fed: time only moves
+  when the client is alive.
+
+Stopping: SIGINT or SIGTERM stops the loop, brakes the arm, shuts the devices down, withdraws
+the liveliness token, closes the session and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import gc
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from pdlor import __version__
+from pdlor import messages as m
+from pdlor.config import from_mapping
+from pdlor.control.pipeline import PipelineConfig
+from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, ProtocolError
+from pdlor.robot_loop import ControlLoop, Hardware, LoopConfig, build_hardware
+from pdlor.transport import DEFAULT_ENDPOINT, open_session
+
+log = logging.getLogger("pdlor.daemon")
+
+ROBOT_MODEL = "UR10"
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The ``[daemon]`` table of a daemon config file (command-line options override it)."""
+
+    robot_id: str = m.DEFAULT_ROBOT_ID
+    """Robot name in the key space ``pdlor/<robot_id>/...`` (A-Z a-z 0-9 _ -)."""
+    listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    """Zenoh endpoints to listen on."""
+    connect: tuple[str, ...] = ()
+    """Zenoh endpoints to connect to (e.g. a router)."""
+    rate_hz: float = 500.0
+    """Control rate (Hz); in simulation the period must be a whole number of physics steps."""
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    """Clock mode (see the module docstring)."""
+    hardware: Literal["sim", "fake", "real", "hil"] = "sim"
+    """Devices: sim (PyBullet world), fake (kinematic fakes), real/hil (not available yet)."""
+    camera: bool = True
+    """Publish camera frames."""
+    camera_rate_hz: float = 30.0
+    """Camera frame rate: wall clock in realtime, simulated time with lockstep_camera=cadence."""
+    lockstep_camera: Literal["request", "cadence", "off"] = "request"
+    """Lockstep rendering: on a step with FLAG_RENDER, at camera_rate_hz of sim time, or never."""
+    lockstep_publish: Literal["step", "tick"] = "step"
+    """Lockstep: publish arm state and wrench after the last tick of each step (``step``) or
+    after every tick (``tick``, slower). Realtime always publishes every tick."""
+    spin_s: float = 0.0002
+    """Realtime: busy-wait this long before each deadline instead of sleeping (s)."""
+    shared_memory: bool = True
+    """Zenoh shared memory between local processes (camera frames)."""
+    safety_status_rate_hz: float = 10.0
+    """Safety status republish rate when nothing changes (Hz)."""
+    zero_ft_on_start: bool = True
+    """Take the F/T bias at start-up (no contact!)."""
+    intrinsics_period_s: float = 1.0
+    """Republish the camera intrinsics this often (s)."""
+    stats_window: int = 30000
+    """Tick periods kept for the loop statistics in the info reply."""
+
+    def __post_init__(self) -> None:
+        try:
+            m.check_robot_id(self.robot_id)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        for name in ("camera_rate_hz", "intrinsics_period_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0")
+        if not 0.0 <= self.spin_s <= 0.01:
+            raise ConfigError("spin_s must be in [0, 0.01]")
+        if not self.listen and not self.connect:
+            raise ConfigError("give at least one listen or connect endpoint")
+
+
+@dataclass(frozen=True)
+class DaemonFile:
+    """A whole daemon config file: ``[daemon]``, ``[pipeline]`` (with its nested tables such as
+    ``[pipeline.safety]``) and ``[sim]`` (:class:`~pdlor.sim_hardware.world.SimWorldConfig`)."""
+
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    sim: Any = None
+
+
+def load_config(path: str | Path | None) -> DaemonFile:
+    """Read a daemon TOML file; unknown tables or keys raise ConfigError."""
+    if path is None:
+        return DaemonFile()
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"cannot read config {path}: {e}") from e
+    unknown = sorted(set(data) - {"daemon", "pipeline", "sim"})
+    if unknown:
+        raise ConfigError(f"{path}: unknown table(s) {unknown}; known: ['daemon', 'pipeline', 'sim']")
+    d = from_mapping(DaemonConfig, data.get("daemon", {}), "daemon")
+    p = from_mapping(PipelineConfig, data.get("pipeline", {}), "pipeline")
+    sim = None
+    if "sim" in data:
+        from pdlor.sim_hardware.world import SimWorldConfig
+
+        sim = from_mapping(SimWorldConfig, data["sim"], "sim")
+    return DaemonFile(d, p, sim)
+
+
+# ============================================================================ zenoh side
+
+
+class ZenohSink:
+    """The loop's :class:`~pdlor.robot_loop.Sink` on Zenoh publishers."""
+
+    def __init__(self, session: Any, k: m.KeySpace) -> None:
+        import zenoh
+
+        rt = dict(express=True, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME)
+        self._arm = session.declare_publisher(k.arm_state, **rt)
+        self._wrench = session.declare_publisher(k.wrench, **rt)
+        self._status = session.declare_publisher(k.safety_status, express=True,
+                                                 congestion_control=zenoh.CongestionControl.DROP)
+        self._event = session.declare_publisher(k.safety_event, express=True,
+                                                congestion_control=zenoh.CongestionControl.BLOCK,
+                                                priority=zenoh.Priority.INTERACTIVE_HIGH)
+        self._ack = session.declare_publisher(k.cmd_ack, express=True,
+                                              congestion_control=zenoh.CongestionControl.DROP)
+        img = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
+        self._color = session.declare_publisher(k.camera_color, **img)
+        self._depth = session.declare_publisher(k.camera_depth, **img)
+        self._intr = session.declare_publisher(k.camera_intrinsics, **img)
+        self._all = [self._arm, self._wrench, self._status, self._event, self._ack, self._color,
+                     self._depth, self._intr]
+        self._img_seq = 0
+
+    def arm_state(self, msg: m.ArmStateMsg) -> None:
+        self._arm.put(msg.encode())
+
+    def wrench(self, msg: m.WrenchMsg) -> None:
+        self._wrench.put(msg.encode())
+
+    def safety(self, msg: m.SafetyStatusMsg) -> None:
+        (self._event if msg.event else self._status).put(msg.encode())
+
+    def ack(self, msg: m.CommandAck) -> None:
+        self._ack.put(msg.encode())
+
+    def frame(self, frame: Any, with_intrinsics: bool) -> None:
+        """Publish an :class:`~pdlor.drivers.base.RgbdFrame` (colour, depth, intrinsics)."""
+        self._img_seq += 1
+        s = frame.stamp_s
+        self._color.put(m.ImageMsg(m.ImageKind.COLOR, frame.color_rgb, frame.sequence, frame.dropped_before,
+                                   frame.frame, s, self._img_seq).encode())
+        self._depth.put(m.ImageMsg(m.ImageKind.DEPTH, frame.depth_m, frame.sequence, frame.dropped_before,
+                                   frame.frame, s, self._img_seq).encode())
+        if with_intrinsics:
+            self.intrinsics(frame.intrinsics, s)
+
+    def intrinsics(self, K: Any, stamp_s: float) -> None:
+        self._intr.put(m.CameraIntrinsicsMsg(K.width, K.height, K.fx, K.fy, K.cx, K.cy,
+                                             tuple(K.coeffs), "camera_color_optical", stamp_s).encode())
+
+    def undeclare(self) -> None:
+        for p in self._all:
+            try:
+                p.undeclare()
+            except Exception:  # noqa: BLE001 - session may be closing
+                pass
+
+
+class LoopStats:
+    """Ring buffer of realtime tick periods (s) for the info reply and the benchmark."""
+
+    def __init__(self, n: int) -> None:
+        self.periods = np.zeros(max(16, n))
+        self.n = 0
+        self.work = np.zeros(max(16, n))
+
+    def add(self, period_s: float, work_s: float) -> None:
+        i = self.n % len(self.periods)
+        self.periods[i] = period_s
+        self.work[i] = work_s
+        self.n += 1
+
+    def summary(self) -> dict[str, float]:
+        k = min(self.n, len(self.periods))
+        if k == 0:
+            return {"samples": 0}
+        p = self.periods[:k] * 1e6
+        w = self.work[:k] * 1e6
+        return {"samples": int(k), "period_p50_us": float(np.percentile(p, 50)),
+                "period_p99_us": float(np.percentile(p, 99)), "period_max_us": float(p.max()),
+                "work_p50_us": float(np.percentile(w, 50)), "work_p99_us": float(np.percentile(w, 99))}
+
+
+class Daemon:
+    """The daemon process: hardware, loop, Zenoh session. :meth:`run` blocks until stopped."""
+
+    def __init__(self, cfg: DaemonConfig, pipeline_cfg: PipelineConfig | None = None, sim_cfg: Any = None) -> None:
+        self.cfg = cfg
+        self.keys = m.keys(cfg.robot_id)
+        self.lockstep = cfg.clock == "lockstep"
+        self._stop = threading.Event()
+        self._steps: queue.Queue = queue.Queue()
+        self._hw: Hardware | None = None
+        self._session: Any = None
+        self._decls: list[Any] = []
+        self._sink: ZenohSink | None = None
+        self.loop: ControlLoop | None = None
+        self.stats = LoopStats(cfg.stats_window)
+        self._pipeline_cfg = pipeline_cfg
+        self._sim_cfg = sim_cfg
+        self._world_lock = threading.RLock()
+        self._started_wall = time.time()
+        self._camera_thread: threading.Thread | None = None
+        self._frames_published = 0
+        self._last_intr_t = -1e9
+        self._next_render_sim_t = 0.0
+
+    # ------------------------------------------------------------------ set-up
+    def open(self) -> None:
+        c = self.cfg
+        self._hw = build_hardware(c.hardware, c.rate_hz, self.lockstep, self._sim_cfg)
+        try:
+            self._session = open_session(c.listen, c.connect, shared_memory=c.shared_memory)
+            self._sink = ZenohSink(self._session, self.keys)
+            lcfg = LoopConfig(rate_hz=c.rate_hz, safety_status_rate_hz=c.safety_status_rate_hz,
+                              zero_ft_on_start=c.zero_ft_on_start, lockstep=self.lockstep)
+            self.loop = ControlLoop(self._hw, self._sink, lcfg, self._pipeline_cfg)
+            self.loop.start()
+            s = self._session
+            k = self.keys
+            self._decls.append(s.declare_subscriber(k.commands_wildcard, self._on_command))
+            self._decls.append(s.declare_queryable(k.info, self._on_info))
+            self._decls.append(s.declare_queryable(k.step, self._on_step))
+            self._decls.append(s.liveliness().declare_token(k.alive))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Tear everything down (idempotent, never raises)."""
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._decls.clear()
+        if self.loop is not None:
+            with self._world_lock:
+                self.loop.shutdown()
+        if self._sink is not None:
+            self._sink.undeclare()
+            self._sink = None
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._session = None
+        if self._hw is not None:
+            try:
+                self._hw.close()
+            except Exception as e:  # noqa: BLE001
+                log.warning("closing hardware: %s", e)
+            self._hw = None
+
+    def request_stop(self, *_: object) -> None:
+        self._stop.set()
+
+    # ------------------------------------------------------------------ zenoh callbacks
+    def _on_command(self, sample: Any) -> None:
+        loop = self.loop
+        if loop is None:
+            return
+        key = str(sample.key_expr)
+        expect = self.keys.command_type_of(key)
+        suffix = key[len(self.keys.prefix) + 1:]
+        if expect is None:
+            loop.count_malformed(suffix, "not a command key")
+            return
+        try:
+            msg = m.decode(sample.payload.to_bytes(), expect)
+        except ProtocolError as e:
+            log.info("malformed payload on %s: %s", key, e)
+            loop.count_malformed(suffix, str(e))
+            return
+        except Exception as e:  # noqa: BLE001 - whatever the bytes are, the daemon stays up
+            loop.count_malformed(suffix, f"undecodable: {type(e).__name__}: {e}")
+            return
+        if not loop.submit(suffix, msg):
+            log.warning("command queue full; dropped %s", expect.name)
+
+    def info(self) -> dict[str, Any]:
+        import zenoh
+
+        c = self.cfg
+        loop = self.loop
+        hw = self._hw
+        out: dict[str, Any] = {
+            "robot_id": c.robot_id,
+            "robot_model": ROBOT_MODEL,
+            "pdlor_version": __version__,
+            "schema_version": m.SCHEMA_VERSION,
+            "zenoh_version": getattr(zenoh, "__version__", "1.x"),
+            "python": sys.version.split()[0],
+            "pid": os.getpid(),
+            "hardware": c.hardware,
+            "clock": c.clock,
+            "rate_hz": c.rate_hz,
+            "camera": {"enabled": c.camera and hw is not None and hw.devices.camera is not None,
+                       "rate_hz": c.camera_rate_hz, "lockstep": c.lockstep_camera,
+                       "frames_published": self._frames_published},
+            "listen": list(c.listen),
+            "connect": list(c.connect),
+            "uptime_s": time.time() - self._started_wall,
+            "keys": self.keys.table(),
+        }
+        if hw is not None:
+            out["hardware_info"] = hw.info
+            cam = hw.devices.camera
+            if cam is not None:
+                K = cam.intrinsics
+                out["camera"]["intrinsics"] = {"width": K.width, "height": K.height, "fx": K.fx, "fy": K.fy,
+                                               "cx": K.cx, "cy": K.cy}
+        if loop is not None:
+            out["counters"] = loop.counters.as_dict()
+            out["controller"] = loop.pipe.mode.value
+            out["controlled_frame"] = loop.pipe.cfg.controlled_frame
+            sc = loop.pipe.safety.cfg
+            out["safety"] = {"latched": loop.pipe.safety.latched, "reason": loop.pipe.safety.reason,
+                             "force_limit_n": sc.force_limit_n, "torque_limit_nm": sc.torque_limit_nm,
+                             "watchdog_timeout_s": sc.watchdog_timeout_s,
+                             "workspace_min_b_m": list(sc.workspace_min_b_m),
+                             "workspace_max_b_m": list(sc.workspace_max_b_m)}
+            out["sim_time_s"] = hw.clock.now_s() if hw is not None else None
+        out["loop"] = self.stats.summary()
+        return out
+
+    def _on_info(self, query: Any) -> None:
+        try:
+            body = m.InfoReply(_json_safe(self.info())).encode()
+        except Exception as e:  # noqa: BLE001
+            body = m.ErrorReply(m.ErrorCode.INTERNAL, f"info: {e}").encode()
+        query.reply(self.keys.info, body)
+
+    def _on_step(self, query: Any) -> None:
+        if not self.lockstep:
+            query.reply(self.keys.step, m.ErrorReply(
+                m.ErrorCode.WRONG_CLOCK_MODE, "the daemon runs in realtime; start it with --clock lockstep").encode())
+            return
+        self._steps.put(query)
+
+    # ------------------------------------------------------------------ running
+    def run(self) -> int:
+        if self.lockstep:
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+        return 0
+
+    def _run_realtime(self) -> None:
+        loop = self.loop
+        assert loop is not None
+        hw = self._hw
+        assert hw is not None
+        if self.cfg.camera and hw.devices.camera is not None:
+            self._camera_thread = threading.Thread(target=self._camera_worker, name="pdlor-camera", daemon=True)
+            self._camera_thread.start()
+        period = 1.0 / self.cfg.rate_hz
+        spin = self.cfg.spin_s
+        clock = time.perf_counter
+        deadline = clock()
+        last_start = deadline
+        while not self._stop.is_set():
+            start = clock()
+            with self._world_lock:
+                loop.tick()
+            end = clock()
+            self.stats.add(start - last_start, end - start)
+            last_start = start
+            deadline += period
+            if end > deadline:
+                loop.counters.missed_deadlines += 1
+                if end > deadline + period:
+                    deadline = end  # re-anchor: no burst of catch-up ticks
+                    continue
+            remaining = deadline - clock() - spin
+            if remaining > 0:
+                time.sleep(remaining)
+            while clock() < deadline:
+                pass
+        if self._camera_thread is not None:
+            self._camera_thread.join(timeout=2.0)
+
+    def _camera_worker(self) -> None:
+        assert self._hw is not None and self._sink is not None
+        cam = self._hw.devices.camera
+        period = 1.0 / self.cfg.camera_rate_hz
+        nxt = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._render_and_publish(cam)
+            except Exception as e:  # noqa: BLE001 - a camera fault does not stop the arm loop
+                log.warning("camera: %s", e)
+                self._stop.wait(0.5)
+            nxt += period
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                nxt = time.monotonic()
+
+    def _render_and_publish(self, cam: Any) -> None:
+        frame = cam.read()
+        now = time.monotonic()
+        with_intr = now - self._last_intr_t >= self.cfg.intrinsics_period_s
+        if with_intr:
+            self._last_intr_t = now
+        self._sink.frame(frame, with_intr)  # type: ignore[union-attr]
+        self._frames_published += 1
+
+    def _run_lockstep(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self._steps.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                reply = self._serve_step(query)
+            except Exception as e:  # noqa: BLE001
+                log.exception("step")
+                reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
+            try:
+                query.reply(self.keys.step, reply)
+            except Exception as e:  # noqa: BLE001 - the asking client may be gone
+                log.info("step reply: %s", e)
+            del query
+        # Answer whatever is still queued so no client waits for a timeout.
+        while True:
+            try:
+                q = self._steps.get_nowait()
+            except queue.Empty:
+                break
+            q.reply(self.keys.step, m.ErrorReply(m.ErrorCode.INTERNAL, "daemon shutting down").encode())
+
+    def _serve_step(self, query: Any) -> bytes:
+        loop = self.loop
+        hw = self._hw
+        assert loop is not None and hw is not None
+        payload = query.payload
+        try:
+            req = m.decode(payload.to_bytes() if payload is not None else b"", m.MsgType.STEP_REQUEST)
+        except ProtocolError as e:
+            loop.count_malformed("step", str(e))
+            return m.ErrorReply(m.ErrorCode.MALFORMED, str(e)).encode()
+        assert isinstance(req, m.StepRequest)
+        if req.command is not None:
+            key = self.keys.command_key(req.command.TYPE)[len(self.keys.prefix) + 1:]
+            ok, reason = loop.apply(key, req.command, hw.clock.now_s())
+            if not ok:
+                return m.ErrorReply(m.ErrorCode.REJECTED, f"{req.command.TYPE.name.lower()}: {reason}").encode()
+        cam = hw.devices.camera if self.cfg.camera else None
+        cadence = cam is not None and self.cfg.lockstep_camera == "cadence"
+        every = self.cfg.lockstep_publish == "tick"
+        last = req.n_ticks - 1
+        with self._world_lock:
+            for i in range(req.n_ticks):
+                loop.tick(feed_watchdog=True, publish=every or i == last)
+                if cadence and hw.clock.now_s() >= self._next_render_sim_t:
+                    self._next_render_sim_t = hw.clock.now_s() + 1.0 / self.cfg.camera_rate_hz
+                    self._render_and_publish(cam)
+            if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:
+                self._render_and_publish(cam)
+        return loop.step_reply().encode()
+
+
+def _json_safe(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        f = float(o)
+        return f if np.isfinite(f) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, (str, int, bool)) or o is None:
+        return o
+    return str(o)
+
+
+# ============================================================================ CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pdlor daemon", description="Run the robot daemon (a Zenoh peer "
+                                "owning the control loop of one arm).")
+    p.add_argument("--robot-id", help=f"robot name in the key space pdlor/<id>/... (default {m.DEFAULT_ROBOT_ID})")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on, repeatable (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to, repeatable")
+    p.add_argument("--config", metavar="FILE", help="TOML file with [daemon], [pipeline], [sim] tables")
+    p.add_argument("--rate-hz", type=float, help="control rate (default 500)")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], help="clock mode (default realtime)")
+    p.add_argument("--hardware", choices=["sim", "fake", "real", "hil"], help="devices (default sim)")
+    p.add_argument("--no-camera", action="store_true", help="do not render/publish camera frames")
+    p.add_argument("--lockstep-camera", choices=["request", "cadence", "off"],
+                   help="lockstep rendering (default request)")
+    p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> DaemonFile:
+    f = load_config(args.config)
+    over: dict[str, Any] = {}
+    if args.robot_id is not None:
+        over["robot_id"] = args.robot_id
+    if args.listen:
+        over["listen"] = tuple(args.listen)
+    if args.connect:
+        over["connect"] = tuple(args.connect)
+        if not args.listen:
+            over.setdefault("listen", f.daemon.listen if args.config else ())
+    if args.rate_hz is not None:
+        over["rate_hz"] = args.rate_hz
+    if args.clock is not None:
+        over["clock"] = args.clock
+    if args.hardware is not None:
+        over["hardware"] = args.hardware
+    if args.no_camera:
+        over["camera"] = False
+    if args.lockstep_camera is not None:
+        over["lockstep_camera"] = args.lockstep_camera
+    try:
+        d = dataclasses.replace(f.daemon, **over)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return DaemonFile(d, f.pipeline, f.sim)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        fc = config_from_args(args)
+    except ConfigError as e:
+        print(f"pdlor daemon: config error: {e}", file=sys.stderr)
+        return 2
+    d = Daemon(fc.daemon, fc.pipeline, fc.sim)
+    signal.signal(signal.SIGTERM, d.request_stop)
+    signal.signal(signal.SIGINT, d.request_stop)
+    try:
+        d.open()
+    except (DeviceNotAvailableError, ConfigError) as e:
+        print(f"pdlor daemon: {e}", file=sys.stderr)
+        return 2
+    except PdlorError as e:
+        print(f"pdlor daemon: cannot start: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:  # noqa: BLE001 - e.g. the listen port is taken
+        print(f"pdlor daemon: cannot start: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    c = fc.daemon
+    print(f"pdlor daemon: robot {c.robot_id!r} ready on {', '.join(c.listen) or '-'}"
+          f"{' -> ' + ', '.join(c.connect) if c.connect else ''} ({c.hardware}, {c.clock}, {c.rate_hz:g} Hz)",
+          flush=True)
+    try:
+        rc = d.run()
+    finally:
+        d.close()
+    d.loop = None  # drop the pipeline (ruckig) before interpreter teardown
+    gc.collect()
+    log.info("stopped cleanly")
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
