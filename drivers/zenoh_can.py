@@ -25,10 +25,9 @@ Wire format of one frame (one Zenoh sample, little-endian, 23 bytes + data, no p
 from __future__ import annotations
 
 import os
+import queue
 import struct
-import threading
 import time
-from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
@@ -110,9 +109,8 @@ class ZenohCanBus(BusABC):
         self._key = f"{key_prefix}/{self._zchannel}"
         self._sender = os.urandom(8)
         self._receive_own = bool(receive_own_messages)
-        self._rx: deque[Message] = deque()
+        self._rx: queue.SimpleQueue[Message | None] = queue.SimpleQueue()  # C-level, fast wake-up
         self._rx_max = max(1, int(rx_queue_size))
-        self._cond = threading.Condition()
         self._closed = False
         self.rx_dropped = 0
         """Frames discarded because the receive queue was full."""
@@ -160,26 +158,28 @@ class ZenohCanBus(BusABC):
     def _enqueue(self, msg: Message, own: bool) -> None:
         if own:
             msg.is_rx = False
-        with self._cond:
-            if len(self._rx) >= self._rx_max:
-                self._rx.popleft()
+        q = self._rx
+        if q.qsize() >= self._rx_max:
+            try:
+                q.get_nowait()
                 self.rx_dropped += 1
-            self._rx.append(msg)
-            self._cond.notify()
+            except queue.Empty:
+                pass
+        q.put(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
-        with self._cond:
-            if not self._rx:
-                if self._closed:
-                    raise CanOperationError("pdlor_zenoh: bus is shut down")
-                if timeout is None:
-                    while not self._rx and not self._closed:
-                        self._cond.wait()
-                elif timeout > 0:
-                    self._cond.wait_for(lambda: self._rx or self._closed, timeout)
-                if not self._rx:
-                    return None, False
-            return self._rx.popleft(), False
+        if self._closed:
+            raise CanOperationError("pdlor_zenoh: bus is shut down")
+        try:
+            if timeout is not None and timeout <= 0:
+                msg = self._rx.get_nowait()
+            else:
+                msg = self._rx.get(timeout=timeout)
+        except queue.Empty:
+            return None, False
+        if msg is None:  # wake-up sentinel from shutdown
+            raise CanOperationError("pdlor_zenoh: bus is shut down")
+        return msg, False
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
         if self._closed:
@@ -218,9 +218,8 @@ class ZenohCanBus(BusABC):
         """Close the Zenoh publisher, subscriber and (own) session. Idempotent."""
         if self._closed:
             return
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
+        self._closed = True
+        self._rx.put(None)  # wake a blocked recv
         try:
             self._close_transport()
         finally:

@@ -12,6 +12,7 @@ import uuid
 import can
 import numpy as np
 import pytest
+
 from pdlor.drivers.ati_can import AtiCanConfig, AtiCanForceTorque
 from pdlor.drivers.zenoh_can import ZenohCanBus, decode_frame, encode_frame
 from pdlor.errors import DeviceTimeoutError
@@ -43,9 +44,14 @@ def test_two_buses_exchange_frames_and_drop_their_own(tcp_port):
     b = can.Bus(interface="pdlor_zenoh", channel=ch, connect=[ep], wait_for_peer_s=10.0, ignore_config=True)
     try:
         assert isinstance(a, ZenohCanBus)
+        deadline = time.monotonic() + 10.0
+        while not a.peer_connected:  # b waited for a; now a waits until it can reach b
+            assert time.monotonic() < deadline, "a never saw b"
+            time.sleep(0.005)
         for i in range(50):
             a.send(can.Message(arbitration_id=0x200 + (i % 16), data=bytes([i]), is_extended_id=False))
-        got = [b.recv(5.0) for _ in range(50)]
+        got = [b.recv(2.0) for _ in range(50)]
+        assert None not in got
         assert [m.data[0] for m in got] == list(range(50))  # reliable and ordered
         assert all(m.is_rx and m.channel == ch for m in got)
         assert a.recv(0.1) is None  # its own frames did not come back
