@@ -220,14 +220,17 @@ class SimRealSenseD435i:
     def depth_counts(self, depth_m: np.ndarray) -> np.ndarray:
         """Noise, holes, range cut and Z16 quantisation of a rendered depth image (metres)."""
         m = self.model
-        z = np.asarray(depth_m, dtype=np.float64)
+        z = np.asarray(depth_m, dtype=np.float32)
         valid = np.isfinite(z) & (z >= m.min_depth_m) & (z <= m.max_depth_m)
-        z = np.where(valid, z, 0.0)
+        z = np.where(valid, z, np.float32(0.0))
         if self.depth_noise_m_per_m2 > 0:
-            z = z + self._rng.standard_normal(z.shape) * self.depth_noise_m_per_m2 * z * z
+            noise = self._rng.standard_normal(z.shape, dtype=np.float32)
+            noise *= np.float32(self.depth_noise_m_per_m2) * z * z
+            z = z + noise
         if self.hole_fraction > 0:
-            valid &= self._rng.random(z.shape) >= self.hole_fraction
-        counts = np.where(valid, np.rint(z / m.depth_unit_m), 0)
+            valid &= self._rng.random(z.shape, dtype=np.float32) >= np.float32(self.hole_fraction)
+        counts = np.rint(z * np.float32(1.0 / m.depth_unit_m))
+        counts[~valid] = 0
         return np.clip(counts, 0, 65535).astype(np.uint16)
 
     def push(self) -> int:
