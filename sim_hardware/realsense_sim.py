@@ -16,7 +16,13 @@ work, alignment and deprojection work. The syncer emits the very first colour fr
 Frames come from ``render() -> (color_rgb uint8 HxWx3, depth_m float32 HxW)``: colour as seen by
 the colour camera (:attr:`D435iCameraModel.color`), depth (z, metres, 0 or inf = no return) as
 seen by the depth imager (:attr:`D435iCameraModel.depth`, posed at
-:attr:`D435iCameraModel.T_color_depth`). The sim adds depth noise growing with z squared,
+:attr:`D435iCameraModel.T_color_depth`). A renderer with a single viewpoint (the PyBullet
+world) uses :meth:`D435iCameraModel.single_view`::
+
+    K = world.camera_intrinsics(640, 480)
+    cam_sim = SimRealSenseD435i(lambda: world.render(640, 480)[:2], D435iCameraModel.single_view(K))
+    camera = RealSenseD435i(source=cam_sim.source)
+ The sim adds depth noise growing with z squared,
 random zero holes, the min/max range cut, and quantises to the depth units. A synthetic
 plane-and-box scene (:class:`PlaneBoxScene`) is provided for tests and demos.
 """
@@ -68,6 +74,13 @@ class D435iCameraModel:
     min_depth_m: float = 0.105
     """Closer returns are holes (D435 min-z at 640x480 is roughly 0.1-0.3 m)."""
     max_depth_m: float = 10.0
+
+    @classmethod
+    def single_view(cls, intrinsics: CameraIntrinsics, fps: int = 30, depth_unit_m: float = 0.001) -> D435iCameraModel:
+        """Colour and depth from one viewpoint with the same intrinsics (identity extrinsics):
+        for renderers that produce both images from one camera, such as
+        ``SimWorld.render``. ``rs.align`` still runs, as an identity mapping."""
+        return cls(intrinsics, intrinsics, np.eye(4), depth_unit_m, fps)
 
     @classmethod
     def at(cls, width: int, height: int, fps: int = 30, depth_unit_m: float = 0.001) -> D435iCameraModel:

@@ -149,3 +149,23 @@ def test_missing_sdk_raises_device_not_available(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # as if it were not installed
     with pytest.raises(DeviceNotAvailableError, match="pyrealsense2"):
         RealSenseD435i().configure()
+
+
+def test_single_view_model_aligns_as_identity():
+    from pdlor.drivers.base import CameraIntrinsics
+
+    K = CameraIntrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
+    model = D435iCameraModel.single_view(K)
+    _, z_true = SCENE.render_view(K, np.eye(4))
+    sim, cam = make(model, depth_noise_m_per_m2=0.0, hole_fraction=0.0)
+    try:
+        sim.push()
+        f = cam.read()
+        assert cam.intrinsics == K
+        got = f.depth_m > 0
+        np.testing.assert_allclose(f.depth_m[got], (np.round(z_true * 1000) / 1000)[got], atol=1e-6)
+        # librealsense 2.59 quirk: rs.align between identical intrinsics rounds some pixel
+        # footprints away and leaves ~1.5-2 % of pixels (stripes) empty
+        assert (~got).mean() < 0.03
+    finally:
+        sim.close()
