@@ -14,6 +14,11 @@ Modes (:class:`ControlMode`):
   toward the target at most ``reference_speed_m_s`` / ``reference_speed_rad_s``.
 * ``PD_FORCE``: the PD force baseline (same reference handling).
 
+In the Cartesian modes the commanded pose goes through the IK (warm-started) and ruckig
+follows that joint stream (:meth:`JointSmoother.track`) within the UR10's joint speed,
+acceleration and jerk limits before it is sent; in POSITION mode ruckig plans to the goal
+(:meth:`JointSmoother.update`) within the same limits.
+
 Frames: the controlled frame is ``controlled_frame`` (default ``"flange"``, the peg-carrying
 face of the end flange, whose origin is the centre of the peg pattern; ``"peg0"`` or
 ``"tool0"`` also work). Poses are ``T_base_<controlled_frame>``; the wrench fed to the
@@ -358,7 +363,7 @@ class ControlPipeline:
         T_cmd = None
         if self._mode is ControlMode.POSITION:
             target = self.smoother.position if self._q_joint_target is None else self._q_joint_target
-            ff = False
+            stream = False
         else:
             ctrl = self.controller
             ref = ctrl.reference
@@ -380,10 +385,10 @@ class ControlPipeline:
                 else:
                     self._q_ik = ik.q_rad
             target = self._q_ik
-            ff = True
-        # 4. ruckig
+            stream = True
+        # 4. ruckig: v/a/j-limited, a stream follower for the IK output, a goal otherwise
         q_prev = self.smoother.position
-        q, dq = self.smoother.track(target) if ff else self.smoother.update(target, feedforward=False)
+        q, dq = self.smoother.track(target) if stream else self.smoother.update(target)
         why = self.safety.joint_command_violation(q, q_prev, dt, workspace=False)
         if why is not None:
             q, dq = self.smoother.stop_update()

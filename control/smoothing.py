@@ -1,17 +1,36 @@
 """Jerk-limited joint smoothing with ruckig, one control cycle per call (online trajectory
 generation, ruckig's real-time pattern: preallocated InputParameter/OutputParameter, the
-output passed back to the input every cycle).
+output passed back to the input every cycle). Every output of every method lies within the
+configured joint speed, acceleration and jerk limits.
 
-* :meth:`JointSmoother.update` moves toward a joint target (position interface). With
-  ``feedforward_velocity`` the target's own rate, estimated from consecutive targets and
-  clipped below ``v_max``, is passed as ruckig's target velocity, so a continuously moving
-  target (the admittance controller's IK output) is tracked with little lag instead of being
-  approached to a stop every cycle.
+* :meth:`JointSmoother.update` moves toward a discrete joint goal (POSITION mode): ruckig,
+  position interface, time synchronisation, zero target speed.
+* :meth:`JointSmoother.track` follows a *stream* of joint targets, one new sample per cycle
+  (the IK solution of the admittance / PD-force command). Ruckig re-planning toward a bare
+  position that moves every cycle lags it (its plan assumes the target stops there) and,
+  given a target speed and acceleration estimated from the stream, re-plans a time-optimal
+  profile that flips between solutions when the command is within a few micro-radians of a
+  moving target (bursts of several mrad). So the stream's state is estimated and given to
+  ruckig as a target a short horizon ahead: with ``H = stream_horizon_s``,
+
+      v_k      = clip((p_k - p_{k-1}) / dt, +-stream_velocity_fraction * v_max)
+      target   = (p_k + v_k (H - dt),  v_k,  0)   reached in no less than H
+                 (InputParameter.minimum_duration = H, Synchronization.Phase)
+
+  and ruckig's first cycle of that plan is the command (the plan starts at the previous
+  command, one period before p_k is due, hence H - dt: a ramp is followed with zero lag). The plan is then a short, smooth
+  connection between two states of the same stream (no solution flips), v/a/j-limited by
+  construction. Measured lag on admittance streams (UR10 limits below, dt 2 ms):
+  ~0.04 mrad for a 3 mm, 1 Hz sinusoid, ~0.3 mrad for 10 mm at 2 Hz, ~0.2 mrad after a
+  20 N force step through the admittance (whose acceleration steps: infinite jerk), see
+  ``tests/unit/test_smoothing.py`` and ``docs/readme/control.md``.
 * :meth:`JointSmoother.stop_update` is one cycle of decelerating to zero velocity (velocity
-  interface, no synchronisation: every joint brakes as fast as its limits allow), for the
-  watchdog and protective stops.
+  interface, no synchronisation: every joint brakes as fast as its stop limits allow), for
+  the watchdog and protective stops.
 
 The smoother's state is the command, not the measured arm: the arm is expected to track it.
+A non-finite target or a ruckig error never raises in the loop: that cycle brakes instead
+(:attr:`JointSmoother.last_result` tells which).
 """
 
 from __future__ import annotations
@@ -25,18 +44,30 @@ from ruckig import (
     OutputParameter,
     Result,
     Ruckig,
+    RuckigError,
     Synchronization,
 )
 
 from pdlor.control._fast import all_finite
+from pdlor.control.safety import UR10_DQ_MAX_RAD_S
 from pdlor.errors import ConfigError, LimitViolation
 
 Vec6 = tuple[float, float, float, float, float, float]
 
-# Defaults below the UR10's rated joint limits (120/120/180/180/180/180 deg/s).
-UR10_SMOOTH_V_MAX_RAD_S = (1.0, 1.0, 1.5, 1.5, 1.5, 1.5)
-UR10_SMOOTH_A_MAX_RAD_S2 = (4.0, 4.0, 6.0, 6.0, 6.0, 6.0)
-UR10_SMOOTH_J_MAX_RAD_S3 = (40.0, 40.0, 60.0, 60.0, 60.0, 60.0)
+# UR10 (CB3) rated joint speeds are 120/120/180/180/180/180 deg/s (UR10_DQ_MAX_RAD_S, also the
+# safety supervisor's protective-stop limit); the smoother commands at most 95 % of them so
+# that the arm's own tracking error cannot trip the protective stop.
+UR10_SMOOTH_V_MAX_RAD_S: Vec6 = tuple(round(0.95 * v, 4) for v in UR10_DQ_MAX_RAD_S)  # type: ignore[assignment]
+# UR publishes no joint acceleration or jerk limits (the joints are torque-limited). 10 rad/s^2
+# for base/shoulder/elbow (size 4/4/3 joints carrying the arm) and 15 rad/s^2 for the wrists
+# match UR's own MoveIt configuration (10 rad/s^2) and stay below what the UR10 reaches with
+# its 10 kg payload. The jerk limits ramp to full acceleration in 10 ms (a/j = 0.01 s), well
+# below e.g. Franka's published 7500 rad/s^3, and high enough that the admittance's response
+# to a contact (an acceleration step) is delayed by only a fraction of a millimetre.
+UR10_SMOOTH_A_MAX_RAD_S2: Vec6 = (10.0, 10.0, 10.0, 15.0, 15.0, 15.0)
+UR10_SMOOTH_J_MAX_RAD_S3: Vec6 = (1000.0, 1000.0, 1000.0, 1500.0, 1500.0, 1500.0)
+
+_OK = (Result.Working, Result.Finished)
 
 
 @dataclass(frozen=True)
@@ -46,7 +77,7 @@ class SmootherConfig:
     dt_s: float = 0.002
     """Control period (s); 500 Hz."""
     v_max_rad_s: Vec6 = UR10_SMOOTH_V_MAX_RAD_S
-    """Joint speed limits (rad/s)."""
+    """Joint speed limits (rad/s); default 95 % of the UR10's rated 120/180 deg/s."""
     a_max_rad_s2: Vec6 = UR10_SMOOTH_A_MAX_RAD_S2
     """Joint acceleration limits (rad/s^2)."""
     j_max_rad_s3: Vec6 = UR10_SMOOTH_J_MAX_RAD_S3
@@ -56,10 +87,12 @@ class SmootherConfig:
     v / stop_a + stop_a / stop_j seconds (35 ms from 0.3 rad/s with the defaults)."""
     stop_j_max_rad_s3: Vec6 = (1000.0, 1000.0, 1000.0, 1000.0, 1000.0, 1000.0)
     """Jerk limit of stop_update (rad/s^3)."""
-    feedforward_velocity: bool = True
-    """Pass the target's finite-difference rate as ruckig's target velocity."""
-    feedforward_fraction: float = 0.95
-    """Clip of the feed-forward speed, as a fraction of v_max."""
+    stream_horizon_s: float = 0.010
+    """track(): ruckig plans to the stream's linear extrapolation this far ahead, in no less
+    than this time (s). 10-20 ms gave the smallest lag; below ~6 ms the plans flip between
+    solutions again."""
+    stream_velocity_fraction: float = 0.95
+    """track(): clip of the stream speed estimate, as a fraction of v_max."""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.dt_s) and self.dt_s > 0):
@@ -69,12 +102,16 @@ class SmootherConfig:
             a = np.asarray(getattr(self, name), dtype=np.float64)
             if a.shape != (6,) or not np.all(np.isfinite(a)) or np.any(a <= 0):
                 raise ConfigError(f"{name}: expected 6 finite values > 0")
-        if not (0.0 < self.feedforward_fraction < 1.0):
-            raise ConfigError("feedforward_fraction must lie in (0, 1)")
+        if not (np.isfinite(self.stream_horizon_s) and self.stream_horizon_s >= self.dt_s):
+            raise ConfigError(f"stream_horizon_s must be >= dt_s, got {self.stream_horizon_s}")
+        if not (0.0 < self.stream_velocity_fraction <= 1.0):
+            raise ConfigError("stream_velocity_fraction must lie in (0, 1]")
 
 
 class JointSmoother:
     """Ruckig-based 6-DoF jerk-limited smoother; see the module docstring."""
+
+    _GOAL, _STREAM, _STOP = 0, 1, 2
 
     def __init__(self, cfg: SmootherConfig | None = None) -> None:
         self.cfg = cfg or SmootherConfig()
@@ -83,18 +120,19 @@ class JointSmoother:
         self._inp = InputParameter(6)
         self._out = OutputParameter(6)
         self._vmax = np.asarray(c.v_max_rad_s, dtype=np.float64)
-        self._amax = np.asarray(c.a_max_rad_s2, dtype=np.float64)
+        self._v_stream = c.stream_velocity_fraction * self._vmax
+        self._lead_s = c.stream_horizon_s - c.dt_s
         self._inp.max_velocity = list(c.v_max_rad_s)
-        self._inp.max_acceleration = list(c.a_max_rad_s2)
-        self._inp.max_jerk = list(c.j_max_rad_s3)
         self._q = np.zeros(6)
         self._dq = np.zeros(6)
         self._ddq = np.zeros(6)
         self._prev_target: np.ndarray | None = None
         self._zeros = [0.0] * 6
         self.last_result: Result | None = None
+        """Ruckig's result of the last cycle (Result.Error... when it braked instead)."""
         self.initialized = False
-        self._mode_velocity = False
+        self._mode = -1
+        self._set_mode(self._GOAL)
 
     @property
     def position(self) -> np.ndarray:
@@ -108,7 +146,29 @@ class JointSmoother:
 
     @property
     def acceleration(self) -> np.ndarray:
+        """Commanded joint accelerations (rad/s^2) after the last cycle."""
         return self._ddq.copy()
+
+    def _set_mode(self, mode: int) -> None:
+        if mode == self._mode:
+            return
+        c, inp = self.cfg, self._inp
+        if mode == self._STOP:
+            inp.control_interface = ControlInterface.Velocity
+            inp.synchronization = Synchronization.No
+            inp.max_acceleration = list(c.stop_a_max_rad_s2)
+            inp.max_jerk = list(c.stop_j_max_rad_s3)
+            inp.minimum_duration = None
+        else:
+            inp.control_interface = ControlInterface.Position
+            inp.synchronization = Synchronization.Phase
+            inp.max_acceleration = list(c.a_max_rad_s2)
+            inp.max_jerk = list(c.j_max_rad_s3)
+            inp.minimum_duration = c.stream_horizon_s if mode == self._STREAM else None
+        inp.target_acceleration = self._zeros
+        if mode != self._STREAM:
+            self._prev_target = None
+        self._mode = mode
 
     def reset(self, q_rad: np.ndarray, dq_rad_s: np.ndarray | None = None,
               ddq_rad_s2: np.ndarray | None = None) -> None:
@@ -120,9 +180,10 @@ class JointSmoother:
         ddq = np.zeros(6) if ddq_rad_s2 is None else np.asarray(ddq_rad_s2, dtype=np.float64)
         if dq.shape != (6,) or ddq.shape != (6,) or not (np.all(np.isfinite(dq)) and np.all(np.isfinite(ddq))):
             raise LimitViolation("dq_rad_s / ddq_rad_s2: expected 6 finite values")
+        amax = np.asarray(self.cfg.a_max_rad_s2)
         self._q[:] = q
         self._dq[:] = np.clip(dq, -self._vmax, self._vmax)
-        self._ddq[:] = ddq
+        self._ddq[:] = np.clip(ddq, -amax, amax)
         inp = self._inp
         inp.current_position = self._q.tolist()
         inp.current_velocity = self._dq.tolist()
@@ -130,117 +191,99 @@ class JointSmoother:
         self._prev_target = None
         self.initialized = True
 
-    def _finish(self, res: Result) -> tuple[np.ndarray, np.ndarray]:
-        self.last_result = res
-        if res in (Result.Working, Result.Finished):
+    def _run(self) -> Result:
+        """One ruckig cycle from the current input; the state advances only on success."""
+        try:
+            res = self._otg.update(self._inp, self._out)
+        except (RuckigError, RuntimeError, ValueError):
+            return Result.Error
+        if res in _OK:
             out = self._out
             self._q[:] = out.new_position
             self._dq[:] = out.new_velocity
             self._ddq[:] = out.new_acceleration
             out.pass_to_input(self._inp)
-        return self._q.copy(), self._dq.copy()
+        return res
 
-    def update(self, q_target_rad: np.ndarray, feedforward: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """One cycle toward ``q_target_rad``; returns (q_next, dq_next) in rad, rad/s.
+    def _brake_instead(self, res: Result) -> tuple[np.ndarray, np.ndarray]:
+        q, dq = self.stop_update()
+        self.last_result = res
+        return q, dq
 
-        ``feedforward`` overrides ``cfg.feedforward_velocity`` for this call: use it for a
-        streamed, continuously moving target; leave it off for discrete goals (a far goal
-        with a feed-forward speed would be reached at speed and overshot).
-
-        A non-finite target or a ruckig error makes this cycle a :meth:`stop_update`
-        (``last_result`` tells which). Never raises in the loop.
-        """
+    def _check_target(self, q_target_rad: np.ndarray, op: str) -> np.ndarray | None:
         if not self.initialized:
-            raise LimitViolation("JointSmoother.update before reset()")
+            raise LimitViolation(f"JointSmoother.{op} before reset()")
         tgt = np.asarray(q_target_rad, dtype=np.float64)
         if tgt.shape != (6,) or not all_finite(tgt):
-            self._prev_target = None
-            return self.stop_update()
+            return None
+        return tgt
+
+    def update(self, q_target_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One cycle toward the discrete joint goal ``q_target_rad`` (reached at rest);
+        returns (q_next, dq_next) in rad, rad/s. For a target that moves every cycle use
+        :meth:`track`."""
+        tgt = self._check_target(q_target_rad, "update")
+        if tgt is None:
+            return self._brake_instead(Result.ErrorInvalidInput)
+        self._set_mode(self._GOAL)
         inp = self._inp
-        if self._mode_velocity:
-            inp.control_interface = ControlInterface.Position
-            inp.synchronization = Synchronization.Time
-            inp.max_acceleration = list(self.cfg.a_max_rad_s2)
-            inp.max_jerk = list(self.cfg.j_max_rad_s3)
-            self._mode_velocity = False
-        use_ff = self.cfg.feedforward_velocity if feedforward is None else feedforward
-        if use_ff and self._prev_target is not None:
-            lim = self.cfg.feedforward_fraction * self._vmax
-            v_ff = np.clip((tgt - self._prev_target) / self.cfg.dt_s, -lim, lim)
-            inp.target_velocity = v_ff.tolist()
-        else:
-            inp.target_velocity = self._zeros
-        self._prev_target = tgt.copy()
         inp.target_position = tgt.tolist()
-        inp.target_acceleration = self._zeros
-        res = self._otg.update(inp, self._out)
-        if res not in (Result.Working, Result.Finished):
-            q, dq = self.stop_update()
-            self.last_result = res
-            return q, dq
-        return self._finish(res)
+        inp.target_velocity = self._zeros
+        res = self._run()
+        if res not in _OK:
+            return self._brake_instead(res)
+        self.last_result = res
+        return self._q.copy(), self._dq.copy()
 
     def track(self, q_target_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One cycle of following a *streamed* target (a new sample every cycle, e.g. the
-        admittance controller's IK solution); returns (q_next, dq_next).
+        admittance controller's IK solution); returns (q_next, dq_next) in rad, rad/s.
 
-        Ruckig re-planning toward a target that keeps moving lags it by tens of mrad (its
-        plan assumes the target stops), which would add delay inside the force loop. So a
-        stream is followed exactly whenever landing on the new sample needs no more than
-        ``v_max`` and ``a_max`` from the current command; otherwise each joint catches up
-        acceleration-limited (the time-optimal braking speed ``sqrt(2 a |e|)`` plus the
-        stream's own speed), within ``v_max`` and ``a_max``. Jerk is not limited on this
-        path: a force impact is a step in the admittance acceleration. The ruckig state is
-        kept in step, so :meth:`update` and :meth:`stop_update` continue smoothly.
+        Ruckig plans, within v/a/j, to ``(p + v H, v, 0)`` in no less than ``H``, with ``v``
+        the stream's finite-difference speed (see the module docstring). A held target
+        (v = 0) is reached at rest. :meth:`update` and :meth:`stop_update` continue smoothly
+        from the state this leaves.
         """
-        if not self.initialized:
-            raise LimitViolation("JointSmoother.track before reset()")
-        tgt = np.asarray(q_target_rad, dtype=np.float64)
-        if tgt.shape != (6,) or not all_finite(tgt):
+        tgt = self._check_target(q_target_rad, "track")
+        if tgt is None:
             self._prev_target = None
-            return self.stop_update()
-        dt = self.cfg.dt_s
-        vmax, amax = self._vmax, self._amax
-        v_land = (tgt - self._q) / dt
-        dv = v_land - self._dq
-        if (np.abs(v_land) <= vmax).all() and (np.abs(dv) <= amax * dt).all():
-            v_new = v_land
-            self.last_result = Result.Working
-        else:
-            lim = self.cfg.feedforward_fraction * vmax
-            if self._prev_target is None:
-                v_t = np.zeros(6)
-            else:
-                v_t = np.clip((tgt - self._prev_target) / dt, -lim, lim)
-            e = tgt - self._q
-            v_des = v_t + np.sign(e) * np.minimum(np.abs(e) / dt, np.sqrt(2.0 * amax * np.abs(e)))
-            v_new = np.clip(np.clip(v_des, self._dq - amax * dt, self._dq + amax * dt), -vmax, vmax)
-            self.last_result = Result.Working
-        self._prev_target = tgt.copy()
-        self._ddq[:] = (v_new - self._dq) / dt
-        if v_new is v_land:
-            self._q[:] = tgt
-        else:
-            self._q += 0.5 * (self._dq + v_new) * dt
-        self._dq[:] = v_new
+            return self._brake_instead(Result.ErrorInvalidInput)
+        self._set_mode(self._STREAM)
         inp = self._inp
-        inp.current_position = self._q.tolist()
-        inp.current_velocity = self._dq.tolist()
-        inp.current_acceleration = self._ddq.tolist()
+        prev = self._prev_target
+        if prev is None:
+            inp.target_position = tgt.tolist()
+            inp.target_velocity = self._zeros
+        else:
+            lim = self._v_stream
+            v = np.clip((tgt - prev) / self.cfg.dt_s, -lim, lim)
+            inp.target_position = (tgt + v * self._lead_s).tolist()
+            inp.target_velocity = v.tolist()
+        self._prev_target = tgt
+        res = self._run()
+        if res not in _OK and prev is not None:
+            # the speed estimate made the target state infeasible: plan to the bare sample
+            inp.target_position = tgt.tolist()
+            inp.target_velocity = self._zeros
+            res = self._run()
+        if res not in _OK:
+            self._prev_target = None
+            return self._brake_instead(res)
+        self.last_result = res
         return self._q.copy(), self._dq.copy()
 
     def stop_update(self) -> tuple[np.ndarray, np.ndarray]:
         """One cycle of braking to zero joint speed (velocity interface, no synchronisation)."""
         if not self.initialized:
             raise LimitViolation("JointSmoother.stop_update before reset()")
-        inp = self._inp
-        if not self._mode_velocity:
-            inp.control_interface = ControlInterface.Velocity
-            inp.synchronization = Synchronization.No
-            inp.max_acceleration = list(self.cfg.stop_a_max_rad_s2)
-            inp.max_jerk = list(self.cfg.stop_j_max_rad_s3)
-            self._mode_velocity = True
-        inp.target_velocity = self._zeros
-        inp.target_acceleration = self._zeros
-        self._prev_target = None
-        return self._finish(self._otg.update(inp, self._out))
+        self._set_mode(self._STOP)
+        self._inp.target_velocity = self._zeros
+        res = self._run()
+        if res not in _OK:  # cannot happen with a state ruckig produced itself; hold still
+            self._dq[:] = 0.0
+            self._ddq[:] = 0.0
+            inp = self._inp
+            inp.current_velocity = self._zeros
+            inp.current_acceleration = self._zeros
+        self.last_result = res
+        return self._q.copy(), self._dq.copy()

@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig
 from pdlor.control.safety import SafetyConfig
 from pdlor.drivers.base import ArmState, Wrench
@@ -68,11 +69,15 @@ def test_admittance_complies_along_the_applied_force(pipe, ur10) -> None:
     assert np.allclose(ur10.fk(loop.q, "flange")[:3, 3] - p0, f_b / K, atol=2e-5)
 
 
-def _assert_continuous(outs, v_max, a_max) -> None:
+def _assert_continuous(outs, v_max, a_max, j_max=None) -> None:
+    """Finite differences of the commanded joint stream within v, a (and j) limits."""
     q = np.array([o.q_cmd_rad for o in outs])
     dq = np.array([o.dq_cmd_rad_s for o in outs])
-    assert np.all(np.abs(np.diff(q, axis=0)) <= v_max * DT * (1 + 1e-9) + 1e-12)
+    assert np.all(np.abs(np.diff(q, axis=0)) <= v_max * DT * (1 + 1e-6))
+    assert np.all(np.abs(np.diff(q, 2, axis=0)) <= a_max * DT**2 * (1 + 1e-6))
     assert np.all(np.abs(np.diff(dq, axis=0)) <= a_max * DT * (1 + 1e-9) + 1e-12)
+    if j_max is not None:
+        assert np.all(np.abs(np.diff(q, 3, axis=0)) <= j_max * DT**3 * (1 + 1e-6))
 
 
 def test_mode_switches_do_not_jump(pipe) -> None:
@@ -92,7 +97,48 @@ def test_mode_switches_do_not_jump(pipe) -> None:
             out = loop.tick()
             assert out.mode is mode and out.status == "ok", out.status
     cfg = pipe.cfg.smoother
-    _assert_continuous(loop.outs, np.asarray(cfg.v_max_rad_s), np.asarray(cfg.a_max_rad_s2))
+    _assert_continuous(loop.outs, np.asarray(cfg.v_max_rad_s), np.asarray(cfg.a_max_rad_s2),
+                       np.asarray(cfg.j_max_rad_s3))
+
+
+def test_admittance_stream_is_smoothed_within_v_a_j_limits_with_small_lag(pipe, ur10) -> None:
+    """IK -> ruckig -> servo in ADMITTANCE mode under a varying contact wrench: a 1 Hz
+    10 N / 0.3 N*m sinusoid (~4 mm, smooth), then a 35 N force step (the admittance's
+    acceleration steps: the stream's jerk is unbounded). The commanded joint stream stays
+    within the smoother's v/a/j limits throughout; it lags the IK target by micro-radians on
+    the smooth part and by a few mrad, briefly, after the step."""
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    d = np.array([0.6, -0.5, 0.62]) / np.linalg.norm([0.6, -0.5, 0.62])
+    tq = np.array([0.3, -0.2, 0.1])
+    n_sine, n_step = 1500, 500
+    lag, stream = [], []
+    for k in range(n_sine + n_step):
+        t = loop.t
+        if k < n_sine:
+            f_b, t_b = 10.0 * d * np.sin(2 * np.pi * t), tq * np.sin(2 * np.pi * t)
+        else:
+            f_b, t_b = 35.0 * d, np.zeros(3)
+        w = _ft_reading_for_force_at_flange(ur10, loop.q, f_b)
+        R = ur10.fk(loop.q, "ft_sensor")[:3, :3]
+        w[3:] += R.T @ t_b
+        pipe.feed_watchdog(t)
+        out = loop.tick(w)
+        assert out.status == "ok" and out.ik_ok, out.status
+        lag.append(np.abs(out.q_cmd_rad - pipe._q_ik).max())
+        stream.append(pipe._q_ik.copy())
+    lag = np.array(lag)
+    cfg = pipe.cfg.smoother
+    V, A, J = (np.asarray(x) for x in (cfg.v_max_rad_s, cfg.a_max_rad_s2, cfg.j_max_rad_s3))
+    _assert_continuous(loop.outs[1:], V, A, J)
+    # the IK stream itself is not jerk-feasible at the step (so the smoother had work to do)
+    assert np.max(np.abs(np.diff(np.array(stream), 3, axis=0)) / DT**3 / J) > 1.5
+    # measured: 0.005 mrad on the sinusoid, 2.65 mrad peak after the step (jerk- and
+    # acceleration-limited), 0.0006 mrad from 0.2 s after it
+    assert lag[:n_sine].max() < 0.05e-3
+    assert lag[n_sine:].max() < 4e-3
+    assert lag[n_sine + 100:].max() < 0.1e-3
 
 
 def test_watchdog_brakes_to_zero_speed_within_150_ms_of_last_command(pipe, ur10) -> None:
