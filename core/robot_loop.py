@@ -285,6 +285,7 @@ class ControlLoop:
         self._last_wrench = np.zeros(6)
         self._last_out: PipelineOutput | None = None
         self._fresh = False
+        self._watchdog_expired = False
         self._seq = {"arm": 0, "wrench": 0, "safety": 0, "ack": 0}
         self._safety_key: tuple = ()
         self._safety_every = max(1, int(round(self.cfg.rate_hz / self.cfg.safety_status_rate_hz)))
@@ -594,6 +595,12 @@ class ControlLoop:
             self.counters.protective_stops += 1
             self._arm_protective_stop(verdict.reason or "protective stop")
             self._publish_event(rule_of(verdict.reason), verdict.reason or "protective stop", now)
+        wd = verdict.decelerate and not verdict.protective_stop
+        if wd != self._watchdog_expired:
+            self._watchdog_expired = wd
+            tmo = self.pipe.safety.cfg.watchdog_timeout_s
+            self._publish_event(m.SafetyRule.WATCHDOG, f"watchdog expired: no command for {tmo:g} s, braking"
+                                if wd else "watchdog cleared: commands arrive again", now)
         # 3. finish a reset request (the check above saw the unlocked arm)
         if reset is not None:
             self._reset_requested = None

@@ -1,0 +1,166 @@
+"""The wire schema: every message round-trips byte for byte, every malformed payload is
+refused with a ProtocolError, and the key space is defined once and consistently."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from pdlor import messages as m
+from pdlor.errors import ProtocolError
+
+
+def _examples() -> list[m.Message]:
+    pose = np.array([0.1, -0.2, 0.3, 0.0, 0.0, 0.0, 1.0])
+    arm = m.ArmStateMsg(np.arange(6) * 0.1, np.arange(6) * -0.01, pose, 123456789, 7, 3, 1,
+                        m.STATUS_PROTECTIVE_STOP | m.STATUS_MOVING, 12.5, 77)
+    wr = m.WrenchMsg(np.arange(6) + 0.5, np.arange(6) - 0.5, "ft_sensor", "flange", 12.5, 78, 2)
+    safety = m.SafetyStatusMsg(m.SafetyRule.FORCE_LIMIT, m.STATUS_PROTECTIVE_STOP, 3, True, 2, "force 120 N", 1.0, 5)
+    return [
+        arm, wr, safety,
+        m.SafetyStatusMsg(m.SafetyRule.WATCHDOG, 0, 1, False, 0, "watchdog", 2.0, 6, event=True),
+        m.ImageMsg(m.ImageKind.COLOR, np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3), 9, 1, stamp_s=3.0),
+        m.ImageMsg(m.ImageKind.DEPTH, np.linspace(0, 2, 20, dtype=np.float32).reshape(4, 5), 9, stamp_s=3.0),
+        m.CameraIntrinsicsMsg(640, 480, 615.0, 616.0, 319.5, 239.5, (0.1, 0.0, 0.0, 0.0, 0.01)),
+        m.ServoJoint(np.linspace(-1, 1, 6), 1.0, 1),
+        m.MoveJoint(np.zeros(6), 0.5, 1.0, 1.0, 2),
+        m.MovePose(pose, 0.1, 0.5),
+        m.Stop(3.0),
+        m.Stiffness(np.full(6, 0.25)),
+        m.TargetPose(pose),
+        m.PoseOffset(np.array([0.001, 0, 0, 0, 0, 0.01])),
+        m.SelectController(m.ControllerMode.ADMITTANCE),
+        m.ResetProtectiveStop(),
+        m.EmergencyStop("operator pressed the button"),
+        m.CommandAck(int(m.MsgType.MOVE_POSE), False, 42, "unreachable"),
+        m.StepRequest(50, m.ServoJoint(np.zeros(6)), flags=m.FLAG_RENDER),
+        m.StepRequest(1),
+        m.StepReply(arm, wr, safety, 12.5),
+        m.ErrorReply(m.ErrorCode.WRONG_CLOCK_MODE, "realtime"),
+        m.InfoReply({"robot_id": "ur10", "rates": [500, 30]}),
+    ]
+
+
+@pytest.mark.parametrize("msg", _examples(), ids=lambda x: type(x).__name__)
+def test_round_trip_is_byte_exact(msg: m.Message) -> None:
+    b = msg.encode()
+    assert b[:4] == m.MAGIC and b[4] == m.SCHEMA_VERSION
+    h = m.decode_header(b)
+    assert h.body_len == len(b) - m.HEADER_SIZE
+    back = m.decode(b)
+    assert type(back) is type(msg)
+    assert back.encode() == b
+    assert back.stamp_s == msg.stamp_s and back.seq == msg.seq
+
+
+def test_arm_state_fields_survive() -> None:
+    arm = _examples()[0]
+    back = m.decode(arm.encode())
+    assert isinstance(back, m.ArmStateMsg)
+    np.testing.assert_array_equal(back.q_rad, arm.q_rad)
+    np.testing.assert_array_equal(back.tcp_pose_b, arm.tcp_pose_b)
+    assert back.tick == 123456789 and back.safety_mode == 3 and back.protective_stop and not back.emergency_stop
+    assert len(arm.encode()) == 24 + 164
+
+
+def test_image_payload_is_raw_pixels() -> None:
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    b = m.ImageMsg(m.ImageKind.COLOR, img, 3).encode()
+    assert len(b) == m.HEADER_SIZE + 24 + img.nbytes
+    assert b[-img.nbytes:] == img.tobytes()
+    back = m.decode(b)
+    np.testing.assert_array_equal(back.data, img)
+
+
+# ----------------------------------------------------------------------------- malformed
+
+def _cases() -> list[tuple[str, bytes]]:
+    good = m.ServoJoint(np.zeros(6)).encode()
+    nan = m.encode_header(m.MsgType.SERVO_JOINT, 48) + struct.pack("<6d", 0, 0, float("nan"), 0, 0, 0)
+    inf = m.encode_header(m.MsgType.MOVE_JOINT, 64) + struct.pack("<8d", 0, 0, 0, 0, 0, float("inf"), 1, 1)
+    return [
+        ("empty", b""),
+        ("truncated header", good[:10]),
+        ("truncated body", good[:-1]),
+        ("wrong magic", b"XXXX" + good[4:]),
+        ("wrong version", good[:4] + bytes([m.SCHEMA_VERSION + 1]) + good[5:]),
+        ("unknown type", good[:5] + bytes([200]) + good[6:]),
+        ("trailing bytes", good + b"\x00"),
+        ("NaN", nan),
+        ("inf", inf),
+        ("short body for type", m.encode_header(m.MsgType.SERVO_JOINT, 8) + struct.pack("<d", 0.0)),
+        ("zero speed", m.encode_header(m.MsgType.MOVE_JOINT, 64) + struct.pack("<8d", 0, 0, 0, 0, 0, 0, 0, 1)),
+        ("bad controller code", m.encode_header(m.MsgType.SELECT_CONTROLLER, 1) + b"\x09"),
+        ("reset with body", m.encode_header(m.MsgType.RESET_PROTECTIVE_STOP, 1) + b"\x00"),
+        ("estop not utf-8", m.encode_header(m.MsgType.EMERGENCY_STOP, 2) + b"\xff\xfe"),
+        ("zero quaternion", m.encode_header(m.MsgType.MOVE_POSE, 72) + struct.pack("<9d", 0, 0, 0, 0, 0, 0, 0, 1, 1)),
+        ("step zero ticks", m.encode_header(m.MsgType.STEP_REQUEST, 4) + struct.pack("<I", 0)),
+        ("step embeds a state", m.encode_header(m.MsgType.STEP_REQUEST, 4 + 188) + struct.pack("<I", 1)
+         + _examples()[0].encode()),
+        ("image size mismatch", m.encode_header(m.MsgType.IMAGE, 24 + 5)
+         + struct.pack("<BBBB3III", 0, 1, 3, 7, 2, 2, 3, 0, 0) + b"\x00" * 5),
+        ("image unknown dtype", m.encode_header(m.MsgType.IMAGE, 24)
+         + struct.pack("<BBBB3III", 0, 9, 2, 7, 0, 0, 1, 0, 0)),
+        ("info not json", m.encode_header(m.MsgType.INFO, 3) + b"{x}"),
+    ]
+
+
+@pytest.mark.parametrize("name,payload", _cases(), ids=[c[0] for c in _cases()])
+def test_malformed_payload_raises_protocol_error(name: str, payload: bytes) -> None:
+    with pytest.raises(ProtocolError) as e:
+        m.decode(payload)
+    assert str(e.value)  # a reason is given
+
+
+def test_decode_enforces_the_expected_type() -> None:
+    b = m.Stop(1.0).encode()
+    with pytest.raises(ProtocolError, match="STOP"):
+        m.decode(b, m.MsgType.SERVO_JOINT)
+    assert isinstance(m.decode(b, (m.MsgType.SERVO_JOINT, m.MsgType.STOP)), m.Stop)
+
+
+def test_every_truncation_of_every_message_is_refused() -> None:
+    for msg in _examples():
+        b = msg.encode()
+        for n in range(len(b)):
+            with pytest.raises(ProtocolError):
+                m.decode(b[:n])
+
+
+def test_constructor_rejects_wrong_length() -> None:
+    with pytest.raises(ProtocolError):
+        m.ServoJoint(np.zeros(5))
+    with pytest.raises(ProtocolError):
+        m.ImageMsg(0, np.zeros((2, 2), dtype=np.int64)).encode()
+
+
+# ----------------------------------------------------------------------------- key space
+
+def test_key_space_is_complete_and_unique() -> None:
+    k = m.keys("ur10_left")
+    all_keys = [row["key"] for row in k.table()]
+    assert len(all_keys) == len(set(all_keys)) == len(m.KEY_TABLE)
+    assert all(key.startswith("pdlor/ur10_left/") for key in all_keys)
+    assert k.arm_state == "pdlor/ur10_left/state/arm"
+    # every command message type has exactly one key, and the key maps back to it
+    for t in set(m.COMMAND_KEY_TYPES.values()):
+        key = k.command_key(t)
+        assert k.command_type_of(key) == t
+        assert key in all_keys
+    assert k.command_type_of("pdlor/ur10_left/state/arm") is None
+    assert k.command_type_of("pdlor/other/cmd/stop") is None
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "x*", "with space", "é", "a" * 65])
+def test_robot_id_is_validated(bad: str) -> None:
+    with pytest.raises(ValueError):
+        m.keys(bad)
+
+
+def test_frames_have_codes() -> None:
+    for f in m.FRAMES:
+        assert m.frame_name(m.frame_code(f)) == f
+    with pytest.raises(ProtocolError):
+        m.frame_code("nowhere")

@@ -1,0 +1,213 @@
+"""The daemon's control loop over the kinematic fakes (no Zenoh, no physics): command
+application and rejection, the pipeline's safety verdicts forwarded to the wire, device
+faults, watchdog, lockstep feeding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pdlor import messages as m
+from pdlor.control.pipeline import PipelineConfig
+from pdlor.control.safety import SafetyConfig
+from pdlor.drivers.base import RobotMode, SafetyMode
+from pdlor.robot_loop import ControlLoop, ListSink, LoopConfig, build_hardware, rule_of
+
+
+def make_loop(lockstep: bool = True, **safety: object) -> tuple[ControlLoop, ListSink]:
+    hw = build_hardware("fake", 500.0, lockstep)
+    sink = ListSink()
+    pcfg = PipelineConfig(safety=SafetyConfig(**safety)) if safety else None
+    loop = ControlLoop(hw, sink, LoopConfig(rate_hz=500.0, lockstep=lockstep), pcfg)
+    loop.start()
+    return loop, sink
+
+
+def run(loop: ControlLoop, n: int, feed: bool = False) -> None:
+    for _ in range(n):
+        loop.tick(feed_watchdog=feed)
+
+
+def test_every_tick_publishes_state_and_wrench_with_stepped_time() -> None:
+    loop, sink = make_loop()
+    run(loop, 10)
+    assert len(sink.states) == len(sink.wrenches) == 10
+    assert [s.tick for s in sink.states] == list(range(1, 11))
+    stamps = np.array([s.stamp_s for s in sink.states])
+    np.testing.assert_allclose(np.diff(stamps), 0.002, atol=1e-12)
+    assert all(s.status & m.STATUS_LOCKSTEP for s in sink.states)
+    assert sink.safeties, "the safety status goes out at start"
+    loop.shutdown()
+
+
+def test_move_joint_reaches_target_through_the_pipeline() -> None:
+    loop, sink = make_loop()
+    q0 = sink.states[-1].q_rad if sink.states else loop._last_state.q_rad
+    target = q0 + np.array([0.2, -0.1, 0.1, 0.0, 0.0, 0.05])
+    loop.submit("cmd/move_joint", m.MoveJoint(target, seq=5))
+    run(loop, 600)
+    np.testing.assert_allclose(sink.states[-1].q_rad, target, atol=1e-6)
+    # intermediate commands are jerk-limited: no step bigger than v_max * dt
+    q = np.array([s.q_rad for s in sink.states])
+    assert np.max(np.abs(np.diff(q, axis=0))) <= 1.5 * 0.002 + 1e-9
+    acks = [a for a in sink.acks if a.command_type == m.MsgType.MOVE_JOINT]
+    assert acks and acks[0].accepted and acks[0].command_seq == 5
+    loop.shutdown()
+
+
+def test_bad_commands_are_rejected_with_reason_and_counted() -> None:
+    loop, sink = make_loop()
+    run(loop, 2)
+    q_before = sink.states[-1].q_rad.copy()
+    loop.submit("cmd/move_joint", m.MoveJoint(np.full(6, 7.0)))      # beyond the joint limits
+    loop.submit("cmd/stiffness", m.Stiffness(np.full(6, 1.5)))       # outside [0, 1]
+    loop.submit("cmd/target_pose", m.TargetPose(np.r_[0.4, 0.2, 0.4, 0, 0, 0, 1.0]))  # wrong controller
+    run(loop, 50)
+    rejected = [a for a in sink.acks if not a.accepted]
+    assert len(rejected) == 3
+    assert all(a.reason for a in rejected)
+    assert loop.counters.commands_rejected == 3
+    assert loop.counters.rejected_by_key == {"cmd/move_joint": 1, "cmd/stiffness": 1, "cmd/target_pose": 1}
+    np.testing.assert_allclose(sink.states[-1].q_rad, q_before, atol=1e-9)
+    loop.shutdown()
+
+
+def test_malformed_counter_and_ack() -> None:
+    loop, sink = make_loop()
+    loop.count_malformed("cmd/stop", "bad magic")
+    assert loop.counters.malformed == 1 and loop.counters.malformed_by_key["cmd/stop"] == 1
+    assert not sink.acks[-1].accepted and "bad magic" in sink.acks[-1].reason
+    loop.shutdown()
+
+
+def test_emergency_stop_latches_refuses_motion_and_resets() -> None:
+    loop, sink = make_loop()
+    run(loop, 2)
+    loop.submit("cmd/emergency_stop", m.EmergencyStop("test"))
+    run(loop, 3)
+    st = sink.states[-1]
+    assert st.emergency_stop and st.protective_stop
+    assert st.safety_mode == SafetyMode.ROBOT_EMERGENCY_STOP
+    assert any(e.event and e.rule == m.SafetyRule.EMERGENCY_STOP for e in sink.safeties)
+    loop.submit("cmd/move_joint", m.MoveJoint(st.q_rad + 0.1))
+    run(loop, 2)
+    assert "protective stop latched" in sink.acks[-1].reason and not sink.acks[-1].accepted
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=9))
+    run(loop, 2)
+    st = sink.states[-1]
+    assert not st.emergency_stop and not st.protective_stop and st.safety_mode == SafetyMode.NORMAL
+    assert any(a.command_type == m.MsgType.RESET_PROTECTIVE_STOP and a.accepted and a.command_seq == 9
+               for a in sink.acks)
+    loop.shutdown()
+
+
+def test_force_limit_trips_and_reset_is_refused_while_the_force_persists() -> None:
+    loop, sink = make_loop(force_limit_n=20.0)
+    run(loop, 2)
+    loop.hw.devices.ft.wrench = np.array([0.0, 0.0, 35.0, 0.0, 0.0, 0.0])  # a push of 35 N
+    run(loop, 2)
+    st = sink.states[-1]
+    assert st.protective_stop and st.safety_mode == SafetyMode.PROTECTIVE_STOP
+    ev = [e for e in sink.safeties if e.event and e.rule == m.SafetyRule.FORCE_LIMIT]
+    assert len(ev) == 1 and ev[0].latched and "35" in ev[0].reason
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop())
+    run(loop, 2)
+    assert sink.states[-1].protective_stop
+    assert "cause persists" in sink.acks[-1].reason
+    loop.hw.devices.ft.wrench = np.zeros(6)
+    run(loop, 2)
+    assert sink.states[-1].protective_stop, "still latched until reset"
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop())
+    run(loop, 2)
+    assert not sink.states[-1].protective_stop
+    assert loop.counters.protective_stops == 1
+    loop.shutdown()
+
+
+def test_device_disconnect_stops_safely_and_is_reported() -> None:
+    loop, sink = make_loop()
+    run(loop, 2)
+    loop.hw.devices.arm.disconnect()
+    run(loop, 5)  # must not raise
+    st = sink.states[-1]
+    assert st.device_fault and st.robot_mode == RobotMode.DISCONNECTED and st.protective_stop
+    assert loop.counters.device_faults == 1
+    assert any(e.event and e.rule == m.SafetyRule.DEVICE_FAULT for e in sink.safeties)
+    loop.submit("cmd/move_joint", m.MoveJoint(np.zeros(6)))
+    run(loop, 1)
+    assert not sink.acks[-1].accepted
+    # the link comes back: the fault clears, the stop stays latched until reset
+    loop.hw.devices.arm.reconnect()
+    run(loop, 2)
+    assert not sink.states[-1].device_fault and sink.states[-1].protective_stop
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop())
+    run(loop, 2)
+    assert not sink.states[-1].protective_stop
+    loop.shutdown()
+
+
+def test_ft_disconnect_is_a_fault_too() -> None:
+    loop, sink = make_loop()
+    run(loop, 1)
+    loop.hw.devices.ft.disconnect()
+    run(loop, 3)
+    assert sink.states[-1].device_fault and np.all(np.isfinite(sink.wrenches[-1].wrench_ft))
+    loop.shutdown()
+
+
+def test_watchdog_brakes_a_stream_that_stops_and_lockstep_steps_feed_it() -> None:
+    loop, sink = make_loop(watchdog_timeout_s=0.02)
+    run(loop, 1)
+    q = sink.states[-1].q_rad.copy()
+    for i in range(20):  # a stream of servo targets arms the watchdog
+        loop.submit("cmd/servo_joint", m.ServoJoint(q + 0.001 * i * np.array([1, 0, 0, 0, 0, 0])))
+        run(loop, 1)
+    run(loop, 30)  # nothing for 60 ms > 20 ms
+    assert any(e.event and e.rule == m.SafetyRule.WATCHDOG for e in sink.safeties)
+    n_events = len([e for e in sink.safeties if e.event])
+    # a step request keeps feeding it: no new watchdog event during fed ticks
+    loop.submit("cmd/servo_joint", m.ServoJoint(q))
+    run(loop, 30, feed=True)
+    new = [e for e in sink.safeties if e.event][n_events:]
+    assert [e.reason.startswith("watchdog cleared") for e in new] == [True]
+    loop.shutdown()
+
+
+def test_controller_selection_and_cartesian_commands() -> None:
+    loop, sink = make_loop()
+    run(loop, 2)
+    loop.submit("cmd/controller", m.SelectController(m.ControllerMode.ADMITTANCE))
+    run(loop, 2)
+    assert sink.states[-1].controller_mode == m.ControllerMode.ADMITTANCE
+    tcp = sink.states[-1].tcp_pose_b.copy()
+    target = tcp.copy()
+    target[2] += 0.01
+    loop.submit("cmd/stiffness", m.Stiffness(np.full(6, 0.5)))
+    loop.submit("cmd/target_pose", m.TargetPose(target))
+    run(loop, 500, feed=True)
+    assert abs(sink.states[-1].tcp_pose_b[2] - target[2]) < 1e-3
+    loop.submit("cmd/servo_joint", m.ServoJoint(np.zeros(6)))
+    run(loop, 1)
+    assert "POSITION" in sink.acks[-1].reason.upper() and not sink.acks[-1].accepted
+    loop.shutdown()
+
+
+@pytest.mark.parametrize("reason,rule", [
+    ("force 120.0 N over the limit 100.0 N", m.SafetyRule.FORCE_LIMIT),
+    ("torque 2.000 N*m over the limit 1.000 N*m", m.SafetyRule.TORQUE_LIMIT),
+    ("flange at [1, 2, 3] m outside the workspace box", m.SafetyRule.WORKSPACE),
+    ("joint 2 at 7.0 rad outside [-6.28, 6.28]", m.SafetyRule.JOINT_LIMIT),
+    ("joint 1 speed 3.0 rad/s over the limit 2.094", m.SafetyRule.SPEED_LIMIT),
+    ("watchdog expired", m.SafetyRule.WATCHDOG),
+    ("emergency stop: operator", m.SafetyRule.EMERGENCY_STOP),
+    (None, m.SafetyRule.NONE),
+])
+def test_rule_of(reason: str | None, rule: m.SafetyRule) -> None:
+    assert rule_of(reason) == rule
+
+
+def test_real_hardware_is_a_clear_error() -> None:
+    from pdlor.errors import DeviceNotAvailableError
+
+    with pytest.raises(DeviceNotAvailableError, match="not available yet"):
+        build_hardware("real", 500.0, False)
