@@ -308,3 +308,13 @@ def test_config_validation():
         AtiCanConfig(read_timeout_s=0.0)
     with pytest.raises(ConfigError):
         AtiCanConfig(calibration_slot=16)
+
+
+def test_config_from_toml_mapping():
+    from pdlor.config import from_mapping
+
+    cfg = from_mapping(AtiCanConfig, {"interface": "pdlor_zenoh", "channel": "ati0", "base_id": 0x21,
+                                      "bus_options": {"connect": ["tcp/127.0.0.1:7450"]}})
+    assert cfg.base_id == 0x21 and cfg.bus_options["connect"] == ["tcp/127.0.0.1:7450"]
+    with pytest.raises(ConfigError, match="read_timeout"):
+        from_mapping(AtiCanConfig, {"read_timeout": 0.01})
