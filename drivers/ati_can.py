@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from pdlor.clock import Clock, WallClock
 from pdlor.drivers import ati_can_codec as codec
 from pdlor.drivers.ati_can_codec import Opcode

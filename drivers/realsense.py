@@ -179,8 +179,8 @@ class RealSenseD435i(RgbdCamera):
     def intrinsics(self) -> CameraIntrinsics:
         """Colour-stream intrinsics (depth is aligned to them)."""
         if self._intr is None:
-            self._require_readable()
-        assert self._intr is not None
+            self._require_readable()  # raises LifecycleError before configure
+            raise NotConnectedError(f"{self.name}: no intrinsics (configure failed?)")
         return self._intr
 
     def read(self) -> RgbdFrame:

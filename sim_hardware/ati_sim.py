@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from pdlor.drivers import ati_can_codec as codec
 from pdlor.drivers.ati_can_codec import Opcode
 
@@ -350,6 +351,16 @@ class _SineSource:
         return self.base + self.amp * math.sin(2 * math.pi * self.freq_hz * (time.monotonic() - self.t0))
 
 
+def _firmware_arg(text: str) -> tuple[int, int, int]:
+    try:
+        major, minor, build = (int(x) for x in text.split("."))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MAJOR.MINOR.BUILD, got {text!r}") from None
+    if not (0 <= major < 256 and 0 <= minor < 256 and 0 <= build < 65536):
+        raise argparse.ArgumentTypeError(f"firmware {text!r} out of range (u8.u8.u16)")
+    return major, minor, build
+
+
 def main(argv: list[str]) -> int:
     """``pdlor sim ati``: a simulated board on a CAN bus until SIGINT/SIGTERM."""
     p = argparse.ArgumentParser(prog="pdlor sim ati", description=__doc__.split("\n\n")[0])
@@ -357,8 +368,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--channel", default="ati0", help="python-can channel (default ati0)")
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on (pdlor_zenoh)")
     p.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (pdlor_zenoh)")
-    p.add_argument("--base-id", type=lambda s: int(s, 0), default=codec.DEFAULT_BASE_ID)
-    p.add_argument("--firmware", default="3.8.1", help="MAJOR.MINOR.BUILD (default 3.8.1)")
+    p.add_argument("--base-id", type=lambda s: int(s, 0), default=codec.DEFAULT_BASE_ID,
+                   help="7-bit base id, e.g. 0x20 (default)")
+    p.add_argument("--firmware", type=_firmware_arg, default=(3, 8, 1), help="MAJOR.MINOR.BUILD (default 3.8.1)")
     p.add_argument("--serial", default="FT45123")
     p.add_argument("--seed", type=int, default=0, help="seed of the calibration matrix and offsets")
     p.add_argument("--gauge-offset", type=float, nargs=6, default=None, metavar="C",
@@ -371,13 +383,14 @@ def main(argv: list[str]) -> int:
     p.add_argument("--sine-hz", type=float, default=0.5)
     p.add_argument("--duration-s", type=float, default=0.0, help="exit after this long (0: run until signalled)")
     a = p.parse_args(argv)
+    if not 0 <= a.base_id <= codec.MAX_BASE_ID:
+        p.error(f"--base-id must be 0..0x7F, got {a.base_id:#x}")
 
     import can
 
     kwargs: dict[str, Any] = {}
     if a.interface == "pdlor_zenoh":
         kwargs = {"listen": a.listen, "connect": a.connect}
-    major, minor, build = (int(x) for x in a.firmware.split("."))
     base = np.array(a.wrench, dtype=np.float64)
     source: WrenchSource = (_SineSource(base, np.array(a.sine_amp), a.sine_hz) if a.sine_amp
                             else constant_wrench(base))
@@ -387,7 +400,7 @@ def main(argv: list[str]) -> int:
     bus = can.Bus(interface=a.interface, channel=a.channel, ignore_config=True, **kwargs)
     try:
         sim = SimAtiNetCanOem(bus, source, calibrations={0: SimCalibration.mini45_like(a.seed)},
-                              serial=a.serial, firmware=(major, minor, build), base_id=a.base_id,
+                              serial=a.serial, firmware=a.firmware, base_id=a.base_id,
                               gauge_offset_counts=a.gauge_offset, noise_counts_std=a.noise_counts,
                               seed=a.seed)
         with sim:

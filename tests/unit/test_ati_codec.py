@@ -7,6 +7,7 @@ import struct
 
 import numpy as np
 import pytest
+
 from pdlor import units
 from pdlor.drivers import ati_can_codec as c
 from pdlor.errors import ProtocolError

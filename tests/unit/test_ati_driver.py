@@ -9,6 +9,7 @@ import uuid
 import can
 import numpy as np
 import pytest
+
 from pdlor.drivers import ati_can_codec as codec
 from pdlor.drivers.ati_can import AtiCanConfig, AtiCanForceTorque, AtiGaugeSaturated, AtiSensorFault
 from pdlor.errors import ConfigError, DeviceTimeoutError, LifecycleError, ProtocolError
