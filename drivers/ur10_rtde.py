@@ -33,6 +33,7 @@ configurable.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -367,6 +368,13 @@ class Ur10RtdeArm(Arm):
         ctl = self._ctl
         if ctl is None or not ctl.isConnected():
             raise NotConnectedError(f"{self.name}: RTDE control connection lost")
-        if not ctl.isProgramRunning() and not ctl.reuploadScript():
-            raise NotConnectedError(f"{self.name}: the control script did not restart")
+        if not ctl.isProgramRunning():
+            if not ctl.reuploadScript():
+                raise NotConnectedError(f"{self.name}: the control script could not be sent")
+            # reuploadScript returns once the script is sent; wait for the program to run
+            t_end = time.monotonic() + 5.0
+            while not ctl.isProgramRunning():
+                if time.monotonic() > t_end:
+                    raise NotConnectedError(f"{self.name}: the control script did not restart within 5 s")
+                time.sleep(0.01)
         self._call(ctl.setTcp, list(self.config.tcp_offset))

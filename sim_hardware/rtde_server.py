@@ -286,7 +286,11 @@ class RtdeServer:
         elif ptype == P.CONTROL_PACKAGE_SETUP_INPUTS:
             self._on_setup_inputs(conn, payload)
         elif ptype == P.CONTROL_PACKAGE_START:
-            conn.send(rc.encode_accepted(P.CONTROL_PACKAGE_START, self._start_stream(conn)))
+            ok = conn.output is not None
+            # the reply must reach the client before the first data package
+            conn.send(rc.encode_accepted(P.CONTROL_PACKAGE_START, ok))
+            if ok:
+                self._start_stream(conn)
         elif ptype == P.CONTROL_PACKAGE_PAUSE:
             self._stop_stream(conn)
             conn.send(rc.encode_accepted(P.CONTROL_PACKAGE_PAUSE, True))

@@ -31,7 +31,6 @@ from __future__ import annotations
 import logging
 import socket
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -526,22 +525,37 @@ def program_kind(text: str) -> str:
     return "other"
 
 
+_BLOCK_OPENERS = ("def ", "thread ", "if ", "while ", "for ")
+
+
 def _looks_complete(text: str) -> bool:
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    return bool(lines) and lines[-1].strip() == "end" and not lines[-1][:1].isspace()
+    """True when the text is one or more complete top-level ``def``/``sec`` blocks: every block
+    opener (``def``, ``thread``, ``if``, ``while``, ``for`` lines ending in ``:``) has its
+    ``end``. This reads the block structure only; nothing is interpreted."""
+    depth = 0
+    opened = False
+    for line in text.splitlines():
+        s = line.split("#", 1)[0].strip()
+        if not s:
+            continue
+        if s.endswith(":") and (s.startswith(_BLOCK_OPENERS) or s.startswith("sec ")):
+            depth += 1
+            opened = True
+        elif s == "end":
+            depth -= 1
+    return opened and depth <= 0 and text.rstrip().endswith("end")
 
 
 class ScriptServer:
-    """Port 30003: accepts programs as text. A program is complete when its last line is an
-    unindented ``end`` and nothing follows for ``settle_s``, or after ``quiet_s`` without data.
+    """Port 30003: accepts programs as text. A program is complete as soon as its top-level
+    block is closed (see :func:`_looks_complete`), otherwise after ``quiet_s`` without data.
     Nothing is sent back (UR's realtime state stream on this port is not emulated)."""
 
     def __init__(self, on_program: Callable[[str], None], host: str = "127.0.0.1", port: int = 30003,
-                 *, settle_s: float = 0.02, quiet_s: float = 0.3) -> None:
+                 *, quiet_s: float = 0.3) -> None:
         self.on_program = on_program
         self.host = host
         self.port = port
-        self.settle_s = settle_s
         self.quiet_s = quiet_s
         self._listener: socket.socket | None = None
         self._running = False
@@ -610,21 +624,20 @@ class ScriptServer:
 
     def _serve(self, sock: socket.socket) -> None:
         buf = bytearray()
-        last = time.monotonic()
         try:
             while self._running:
-                timeout = self.settle_s if buf and _looks_complete(buf.decode("utf-8", "replace")) else self.quiet_s
-                sock.settimeout(timeout if buf else 1.0)
+                sock.settimeout(self.quiet_s if buf else 1.0)
                 try:
                     data = sock.recv(65536)
                 except TimeoutError:
-                    if buf and time.monotonic() - last >= min(timeout, self.quiet_s):
-                        self._deliver(buf)
+                    if buf:
+                        self._deliver(buf)  # no block structure: take what came as one program
                     continue
                 if not data:
                     break
                 buf += data
-                last = time.monotonic()
+                if _looks_complete(buf.decode("utf-8", "replace")):
+                    self._deliver(buf)
         except OSError:
             pass
         finally:
