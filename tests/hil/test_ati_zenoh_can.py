@@ -90,7 +90,6 @@ def sim_process(tcp_port):
         proc.communicate(timeout=10)
 
 
-@pytest.mark.slow
 def test_driver_polls_simulated_sensor_in_another_process(sim_process):
     proc, ep, channel = sim_process
     cfg = AtiCanConfig(interface="pdlor_zenoh", channel=channel,

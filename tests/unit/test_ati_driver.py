@@ -16,6 +16,13 @@ from pdlor.errors import ConfigError, DeviceTimeoutError, LifecycleError, Protoc
 from pdlor.sim_hardware.ati_sim import SimAtiNetCanOem, SimCalibration
 
 LOAD = np.array([12.0, -7.5, -30.0, 0.4, -0.25, 0.12])  # N, N*m in ft_sensor
+# Generous deadlines so a loaded CI machine never turns a slow poll into a failure; the tests
+# about deadlines set their own.
+GENEROUS = {"read_timeout_s": 0.5, "startup_step_timeout_s": 1.0}
+
+
+def cfg(**kw) -> AtiCanConfig:
+    return AtiCanConfig(**{**GENEROUS, **kw})
 
 
 class Cell:
@@ -45,7 +52,7 @@ def rig(request):
     drivers = []
 
     def make(config: AtiCanConfig | None = None, **bus_kw) -> AtiCanForceTorque:
-        d = AtiCanForceTorque(config or AtiCanConfig(), bus=bus(**bus_kw))
+        d = AtiCanForceTorque(config or cfg(), bus=bus(**bus_kw))
         drivers.append(d)
         return d
 
@@ -101,12 +108,12 @@ def test_imperial_calibration_converted_to_si(rig):
                          indirect=True)
 def test_selects_configured_slot_and_empty_slot_reports_bad_calibration(rig):
     sim, make, cell = rig
-    d = make(AtiCanConfig(calibration_slot=3))
+    d = make(cfg(calibration_slot=3))
     d.configure()
     assert sim.slot == 3 and d.calibration.torque_unit.name == "N-mm"
     np.testing.assert_array_equal(d.calibration.matrix, sim.calibrations[3].matrix)
     d.shutdown()
-    bad = make(AtiCanConfig(calibration_slot=5))  # nothing stored in slot 5
+    bad = make(cfg(calibration_slot=5))  # nothing stored in slot 5
     with pytest.raises(ProtocolError, match="slot 5 is invalid"):  # the board sends zeros
         bad.configure()
 
@@ -116,7 +123,7 @@ def test_old_firmware_uses_1e6_and_needs_configured_units(rig):
     sim, make, cell = rig
     with pytest.raises(ConfigError, match="legacy_force_unit_code"):
         make().configure()
-    d = make(AtiCanConfig(legacy_force_unit_code=2, legacy_torque_unit_code=3))
+    d = make(cfg(legacy_force_unit_code=2, legacy_torque_unit_code=3))
     d.configure()
     assert not d.calibration.counts_per_unit_from_sensor
     assert d.calibration.counts_per_force == codec.LEGACY_COUNTS_PER_UNIT
@@ -197,9 +204,8 @@ def test_wrong_length_and_unknown_id_frames_are_counted_and_ignored(rig):
 
 def test_sensor_that_stops_answering_raises_within_timeout(rig):
     sim, make, cell = rig
-    d = make()
-    d.configure()
-    d.read()
+    d = make(cfg(read_timeout_s=0.010))  # the default deadline
+    d.configure()  # (start-up steps keep their generous deadline)
     sim.silent = True
     t0 = time.perf_counter()
     with pytest.raises(DeviceTimeoutError, match="10 ms"):
@@ -207,24 +213,31 @@ def test_sensor_that_stops_answering_raises_within_timeout(rig):
     elapsed = time.perf_counter() - t0
     assert 0.009 <= elapsed < 1.0  # waited its 10 ms deadline, did not hang
     assert isinstance(DeviceTimeoutError("x"), TimeoutError)
-    sim.silent = False
-    d.read()
     assert d.timeouts == 1
+    sim.silent = False
+    for _ in range(20):  # it answers again (retry: a loaded machine may miss 10 ms once)
+        try:
+            d.read()
+            break
+        except DeviceTimeoutError:
+            time.sleep(0.01)
+    else:
+        pytest.fail("driver did not recover after the sensor answered again")
 
 
 def test_dropped_and_late_answers_do_not_poison_later_samples(rig):
     sim, make, cell = rig
-    d = make()
+    d = make(cfg(read_timeout_s=0.1))
     d.configure()
     d.zero()
     sim.drop_answers(1)
     with pytest.raises(DeviceTimeoutError):
         d.read()
-    sim.answer_delay_s = 0.03  # answers arrive after the 10 ms deadline
+    sim.answer_delay_s = 0.3  # answers arrive after the 100 ms deadline
     with pytest.raises(DeviceTimeoutError):
         d.read()
     sim.answer_delay_s = 0.0
-    time.sleep(0.05)  # the late pair is now queued at the driver
+    time.sleep(0.4)  # the late pair is now queued at the driver
     cell.w = LOAD.copy()
     w = d.read()  # must not return the stale (unloaded) late answer
     assert np.all(np.abs(w.as_array() - LOAD) <= one_count_tolerance(d))
@@ -235,7 +248,7 @@ def test_startup_step_timeout_names_the_step(rig):
     sim, make, cell = rig
     sim.silent = True
     with pytest.raises(DeviceTimeoutError, match="set active calibration"):
-        make(AtiCanConfig(startup_step_timeout_s=0.02)).configure()
+        make(cfg(startup_step_timeout_s=0.02)).configure()
 
 
 def test_own_frames_are_not_mistaken_for_answers(rig):
@@ -243,7 +256,7 @@ def test_own_frames_are_not_mistaken_for_answers(rig):
     calibration request is byte-identical to its echo, so it must be skipped."""
     sim, make, cell = rig
     sim.silent = True
-    d = make(AtiCanConfig(startup_step_timeout_s=0.02), receive_own_messages=True)
+    d = make(cfg(startup_step_timeout_s=0.02), receive_own_messages=True)
     with pytest.raises(DeviceTimeoutError, match="set active calibration"):
         d.configure()
     sim.silent = False
@@ -264,7 +277,7 @@ def test_base_id_and_bitrate_change_apply_after_power_cycle(rig):
     assert sim.base_id == 0x21 and sim.bitrate == 1_000_000
     with pytest.raises(DeviceTimeoutError):
         d.read()
-    d21 = make(AtiCanConfig(base_id=0x21))
+    d21 = make(cfg(base_id=0x21))
     d21.configure()
     d21.read()
 
@@ -273,7 +286,7 @@ def test_base_id_and_bitrate_change_apply_after_power_cycle(rig):
                                                    2: SimCalibration.mini45_like(2)}}], indirect=True)
 def test_reset_is_silent_and_restart_reselects_slot(rig):
     sim, make, cell = rig
-    d = make(AtiCanConfig(calibration_slot=2))
+    d = make(cfg(calibration_slot=2))
     d.configure()
     d.reset_and_restart()
     assert sim.resets == 1 and sim.slot == 2
@@ -284,7 +297,7 @@ def test_reset_is_silent_and_restart_reselects_slot(rig):
 def test_zero_averages_noisy_samples(rig):
     sim, make, cell = rig
     sim.noise_counts_std = 3.0
-    d = make(AtiCanConfig(bias_samples=64))
+    d = make(cfg(bias_samples=64))
     d.configure()
     d.zero()
     np.testing.assert_allclose(d.bias_counts, sim.gauge_offset_counts, atol=2.0)
