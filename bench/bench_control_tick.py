@@ -1,10 +1,11 @@
 """Cost of one control tick (ADMITTANCE mode): wrench processing + safety + admittance + IK +
-stream tracking, through ControlPipeline.tick, plus each stage alone.
+ruckig (v/a/j-limited stream following), through ControlPipeline.tick, plus each stage alone.
 
     .venv/bin/python bench/bench_control_tick.py [--ticks 5000]
 
 The arm follows the command exactly; a slowly varying contact wrench keeps the admittance
-and IK busy (the IK is warm-started, as in the loop). Prints p50/p99/max in microseconds.
+and IK busy (the IK is warm-started, as in the loop). Prints p50/p99/max in microseconds, and
+how far ruckig's command lags the IK target (max over joints, mrad).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import os
 import time
 
 import numpy as np
+
 from pdlor.control.admittance import AdmittanceController
 from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig
 from pdlor.control.safety import SafetySupervisor
@@ -47,6 +49,7 @@ def main() -> None:
     f = np.stack([5 * np.sin(2 * np.pi * 0.5 * t), 4 * np.cos(2 * np.pi * 0.3 * t), -10 + 3 * np.sin(t),
                   0.1 * np.sin(t), 0.05 * np.cos(t), 0.02 * np.sin(2 * t)], axis=1)
     us = np.empty(n)
+    lag = np.empty(n)
     statuses: dict[str, int] = {}
     for k in range(n + 200):
         st = ArmState(t[k], q, dq, Pose.identity())
@@ -58,11 +61,14 @@ def main() -> None:
         q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
         if k >= 200:
             us[k - 200] = (t1 - t0) / 1e3
+            lag[k - 200] = float(np.abs(q - pipe._q_ik).max())
             key = out.status.split(":")[0]
             statuses[key] = statuses.get(key, 0) + 1
     print(f"pdlor control tick bench: {n} ticks, ADMITTANCE mode, dt {DT * 1e3:.0f} ms, "
           f"{os.cpu_count()} CPUs visible, statuses {statuses}")
     _stats("ControlPipeline.tick (all stages)", us)
+    print(f"  command lag behind the IK target: p50 {np.percentile(lag, 50) * 1e3:.4f} mrad, "
+          f"max {lag.max() * 1e3:.4f} mrad")
 
     # stages alone, same inputs
     wp = WrenchProcessor()
@@ -73,7 +79,7 @@ def main() -> None:
     sm = JointSmoother()
     sm.reset(Q0)
     stage = {k: np.empty(n) for k in ("fk ft_sensor + wrench.process", "safety.check", "admittance.update",
-                                       "ik (warm start)", "smoother.track")}
+                                       "ik (warm start)", "smoother.track (ruckig)")}
     qk = Q0.copy()
     for k in range(n):
         a = time.perf_counter_ns()

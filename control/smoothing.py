@@ -122,6 +122,7 @@ class JointSmoother:
         self._vmax = np.asarray(c.v_max_rad_s, dtype=np.float64)
         self._v_stream = c.stream_velocity_fraction * self._vmax
         self._lead_s = c.stream_horizon_s - c.dt_s
+        self._inv_dt = 1.0 / c.dt_s
         self._inp.max_velocity = list(c.v_max_rad_s)
         self._q = np.zeros(6)
         self._dq = np.zeros(6)
@@ -255,8 +256,8 @@ class JointSmoother:
             inp.target_position = tgt.tolist()
             inp.target_velocity = self._zeros
         else:
-            lim = self._v_stream
-            v = np.clip((tgt - prev) / self.cfg.dt_s, -lim, lim)
+            lim = self._v_stream  # np.minimum/maximum: np.clip costs ~5 us on a 6-vector
+            v = np.minimum(np.maximum((tgt - prev) * self._inv_dt, -lim), lim)
             inp.target_position = (tgt + v * self._lead_s).tolist()
             inp.target_velocity = v.tolist()
         self._prev_target = tgt
