@@ -10,7 +10,7 @@
 :meth:`RobotClient.connect` fails with :class:`~pdlor.errors.NotConnectedError` within
 ``timeout_s`` (5 s) when no daemon of that robot answers. Commands are fire-and-forget puts;
 ``wait=True`` (or :meth:`RobotClient.command`) waits for the daemon's acknowledgement on
-``cmd/ack`` and raises :class:`~pdlor.errors.LimitViolation` /
+``ack`` and raises :class:`~pdlor.errors.LimitViolation` /
 :class:`~pdlor.errors.SafetyStop` when it rejected the command. Streaming commands
 (servo_joint, stiffness, pose_offset) are acknowledged only when rejected; the latest rejection
 is in :attr:`RobotClient.last_rejection`.

@@ -308,7 +308,9 @@ class Daemon:
         expect = self.keys.command_type_of(key)
         suffix = key[len(self.keys.prefix) + 1:]
         if expect is None:
-            loop.count_malformed(suffix, "not a command key")
+            # Counted but not acknowledged (an ack answering a stray key could feed a loop).
+            loop.counters.malformed += 1
+            loop.counters.malformed_by_key[suffix] += 1
             return
         try:
             msg = m.decode(sample.payload.to_bytes(), expect)

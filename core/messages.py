@@ -177,7 +177,7 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("wrench", "state/wrench", "pub", "daemon->client", "every control tick (500 Hz)", "WRENCH, 24 + 98 = 122 B"),
     KeySpec("safety_status", "safety/status", "pub", "daemon->client", "10 Hz and on every change", "SAFETY_STATUS"),
     KeySpec("safety_event", "safety/event", "pub", "daemon->client", "on trip, reset, e-stop, device fault", "SAFETY_EVENT"),
-    KeySpec("cmd_ack", "cmd/ack", "pub", "daemon->client", "per command (servo: only rejections)", "COMMAND_ACK"),
+    KeySpec("cmd_ack", "ack", "pub", "daemon->client", "per command (servo: only rejections)", "COMMAND_ACK"),
     KeySpec("camera_color", "camera/color", "pub", "daemon->client", "30 Hz (SHM between local processes)", "IMAGE kind=color, uint8 HxWx3 RGB"),
     KeySpec("camera_depth", "camera/depth", "pub", "daemon->client", "30 Hz, same seq as colour", "IMAGE kind=depth, float32 HxW metres (0 = hole)"),
     KeySpec("camera_intrinsics", "camera/intrinsics", "pub", "daemon->client", "1 Hz and with the first frame", "CAMERA_INTRINSICS"),
@@ -631,7 +631,7 @@ class MoveJoint(Message):
 class MovePose(Message):
     """``cmd/move_pose``. Body ``<7d d d`` (72 B): ``T_base_tool0`` target [x y z qx qy qz qw],
     speed_m_s (> 0), accel_m_s2 (> 0). Solved by IK from the current joints; unreachable:
-    rejected (see ``cmd/ack``)."""
+    rejected (see ``ack``)."""
 
     TYPE = MsgType.MOVE_POSE
     pose_b: np.ndarray
@@ -792,7 +792,7 @@ _ACK = struct.Struct("<BBI")
 
 @dataclass(frozen=True)
 class CommandAck(Message):
-    """``cmd/ack``. Body ``<B B I`` (6 B) then a UTF-8 reason: command type (u8; 0 if the
+    """``ack``. Body ``<B B I`` (6 B) then a UTF-8 reason: command type (u8; 0 if the
     payload was too broken to tell), accepted (u8 0/1), the command's seq (u32)."""
 
     TYPE = MsgType.COMMAND_ACK

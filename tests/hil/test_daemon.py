@@ -1,0 +1,248 @@
+"""The robot daemon over real Zenoh on loopback, simulated hardware in realtime: info, the
+500 Hz state stream, moves, malformed payloads on every command key, emergency stop, the
+watchdog when a streaming client is SIGKILLed, clean SIGTERM/SIGINT, no daemon."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pdlor import messages as m
+from pdlor.client import RobotClient
+from pdlor.errors import LifecycleError, NotConnectedError, SafetyStop
+
+pytestmark = pytest.mark.hil
+
+
+def test_info_reply(rt_daemon) -> None:
+    with rt_daemon.client() as c:
+        info = c.info()
+    assert info["robot_id"] == "hil_rt" and info["robot_model"] == "UR10"
+    assert info["schema_version"] == m.SCHEMA_VERSION
+    assert info["clock"] == "realtime" and info["rate_hz"] == 500.0 and info["hardware"] == "sim"
+    keys = {row["key"] for row in info["keys"]}
+    assert keys == {row["key"] for row in m.keys("hil_rt").table()}
+    assert info["counters"]["ticks"] > 0
+
+
+def test_state_stream_carries_every_tick(rt_daemon) -> None:
+    """Each control tick publishes one state, 2 ms of simulated time apart (printed: the
+    rate seen by the client)."""
+    got: list[m.ArmStateMsg] = []
+    with rt_daemon.client() as c:
+        c.wait_state()
+        unsub = c.subscribe_state(got.append)
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        unsub()
+        dt = time.monotonic() - t0
+        w = c.wrench()
+    ticks = np.array([s.tick for s in got])
+    stamps = np.array([s.stamp_s for s in got])
+    print(f"\nstate stream: {len(got)} states in {dt:.2f} s = {len(got) / dt:.0f} Hz; "
+          f"tick gaps > 1: {int(np.sum(np.diff(ticks) > 1))}")
+    assert len(got) > 50
+    assert np.all(np.diff(ticks) >= 1)
+    # the stamp is the simulated control clock: exactly one period per tick
+    np.testing.assert_allclose(np.diff(stamps), 0.002 * np.diff(ticks), atol=1e-9)
+    # almost every tick arrives (DROP congestion control may lose a few under load)
+    assert (ticks[-1] - ticks[0] + 1) / len(got) < 1.2
+    assert w is not None and w.ft_frame == "ft_sensor" and np.all(np.isfinite(w.wrench_ctrl))
+
+
+def test_move_joint_and_move_pose_verified_through_the_state(rt_daemon) -> None:
+    with rt_daemon.client() as c:
+        st = c.wait_state()
+        target = st.q_rad + np.array([0.15, -0.05, 0.05, 0.0, 0.0, 0.1])
+        c.move_joint(target, wait=True, timeout_s=20.0)
+        np.testing.assert_allclose(c.state().q_rad, target, atol=3e-3)
+        p = c.state().tcp_pose_b.copy()
+        p[2] -= 0.05
+        c.move_pose(p, wait=True, timeout_s=20.0)
+        st = c.wait_state(newer_than_tick=c.state().tick)
+        assert np.linalg.norm(st.tcp_pose_b[:3] - p[:3]) < 2e-3
+        # unreachable pose: rejected with a reason, nothing moves
+        with pytest.raises(Exception, match="move_pose"):
+            c.move_pose(np.r_[3.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0], wait=True)
+        assert c.last_rejection is not None and c.last_rejection.command_type == m.MsgType.MOVE_POSE
+
+
+def _bad_payloads(t: m.MsgType) -> dict[str, bytes]:
+    """A well-formed example of type t, then four ways to break it."""
+    ex = {
+        m.MsgType.SERVO_JOINT: m.ServoJoint(np.zeros(6)),
+        m.MsgType.MOVE_JOINT: m.MoveJoint(np.zeros(6)),
+        m.MsgType.MOVE_POSE: m.MovePose(np.r_[0.4, 0.2, 0.4, 1.0, 0, 0, 0]),
+        m.MsgType.STOP: m.Stop(),
+        m.MsgType.STIFFNESS: m.Stiffness(np.full(6, 0.5)),
+        m.MsgType.TARGET_POSE: m.TargetPose(np.r_[0.4, 0.2, 0.4, 1.0, 0, 0, 0]),
+        m.MsgType.POSE_OFFSET: m.PoseOffset(np.zeros(6)),
+        m.MsgType.SELECT_CONTROLLER: m.SelectController(0),
+        m.MsgType.RESET_PROTECTIVE_STOP: m.ResetProtectiveStop(),
+        m.MsgType.EMERGENCY_STOP: m.EmergencyStop("x"),
+    }[t]
+    good = ex.encode()
+    body = good[m.HEADER_SIZE:]
+    out = {
+        "truncated": good[:-1] if len(body) else good[:m.HEADER_SIZE - 3],
+        "wrong magic": b"BAD!" + good[4:],
+        "wrong version": good[:4] + bytes([m.SCHEMA_VERSION + 7]) + good[5:],
+        "wrong type for the key": m.Stop().encode() if t != m.MsgType.STOP else m.ResetProtectiveStop().encode(),
+    }
+    # NaN in the first float of the body (commands with floats), or a non-UTF-8 reason
+    if t in (m.MsgType.SELECT_CONTROLLER,):
+        out["bad value"] = good[:m.HEADER_SIZE] + b"\x63"
+    elif t == m.MsgType.RESET_PROTECTIVE_STOP:
+        out["bad value"] = m.encode_header(t, 1) + b"\x00"
+    elif t == m.MsgType.EMERGENCY_STOP:
+        out["bad value"] = m.encode_header(t, 2) + b"\xff\xfe"
+    else:
+        out["NaN"] = good[:m.HEADER_SIZE] + np.float64(np.nan).tobytes() + body[8:]
+    return out
+
+
+def test_malformed_payloads_on_every_command_key_are_counted_and_survived(rt_daemon) -> None:
+    import zenoh
+
+    from pdlor.transport import open_session
+
+    k = m.keys(rt_daemon.robot_id)
+    raw = open_session(connect=[rt_daemon.endpoint])  # a plain Zenoh peer sending raw bytes
+    with rt_daemon.client() as c:
+        before = c.info()["counters"]
+        st0 = c.wait_state()
+        sent: dict[str, int] = {}
+        for suffix, t in m.COMMAND_KEY_TYPES.items():
+            bad = _bad_payloads(t)
+            for payload in bad.values():
+                raw.put(f"{k.prefix}/{suffix}", payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            sent[suffix] = len(bad)
+        raw.close()
+        time.sleep(0.5)
+        after = c.info()["counters"]
+        # still serving: the state stream goes on, a valid command is applied
+        st1 = c.wait_state(newer_than_tick=st0.tick + 10)
+        assert not st1.protective_stop, "no malformed payload may reach the arm"
+        c.move_joint(st1.q_rad + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.05]), wait=True, timeout_s=20.0)
+    for suffix, n in sent.items():
+        got = after["malformed_by_key"].get(suffix, 0) - before["malformed_by_key"].get(suffix, 0)
+        assert got == n, f"{suffix}: {got} of {n} malformed payloads counted"
+    assert after["malformed"] - before["malformed"] == sum(sent.values())
+    assert after["last_malformed_reason"]
+
+
+def test_emergency_stop_latches_until_reset(rt_daemon) -> None:
+    with rt_daemon.client() as c:
+        st = c.wait_state()
+        c.emergency_stop("hil test", wait=True)
+        st = c.wait_until(lambda s: s.emergency_stop, 5.0)
+        assert st.protective_stop and st.safety_mode in (3, 7)
+        with pytest.raises(SafetyStop):
+            c.move_joint(st.q_rad + 0.05, wait=True)
+        ev = [e for e in c.safety_events() if e.rule == m.SafetyRule.EMERGENCY_STOP]
+        assert ev and ev[0].latched and "hil test" in ev[0].reason
+        c.reset_protective_stop(wait=True)
+        st = c.wait_until(lambda s: not s.protective_stop and not s.emergency_stop, 5.0)
+        assert st.safety_mode == 1
+        c.move_joint(st.q_rad + np.array([0.0, 0.0, 0.0, 0.0, 0.05, 0.0]), wait=True, timeout_s=20.0)
+
+
+_STREAMER = r"""
+import sys, time, numpy as np
+from pdlor.client import RobotClient
+c = RobotClient.connect(sys.argv[1], [sys.argv[2]])
+st = c.wait_state()
+q = st.q_rad.copy()
+print("streaming", flush=True)
+t0 = time.monotonic()
+while True:
+    t = time.monotonic() - t0
+    c.servo_joint(q + np.array([0.4 * min(t, 10.0), 0, 0, 0, 0, 0]))  # joint 0 at 0.4 rad/s
+    time.sleep(0.002)
+"""
+
+
+def test_watchdog_stops_the_arm_when_the_streaming_client_is_killed(rt_daemon) -> None:
+    """A client streaming servo targets is SIGKILLed mid-motion: the joint speed is zero
+    within 150 ms of its last command (measured on the daemon's control clock)."""
+    states: list[m.ArmStateMsg] = []
+    with rt_daemon.client() as obs:
+        st = obs.wait_state()
+        if st.protective_stop:
+            obs.reset_protective_stop(wait=True)
+        unsub = obs.subscribe_state(states.append)
+        p = subprocess.Popen([sys.executable, "-c", _STREAMER, rt_daemon.robot_id, rt_daemon.endpoint],
+                             stdout=subprocess.PIPE, text=True)
+        try:
+            assert p.stdout is not None and "streaming" in p.stdout.readline()
+            obs.wait_until(lambda s: abs(s.dq_rad_s[0]) > 0.2, 10.0)
+            n_ev = len(obs.safety_events())
+            p.send_signal(signal.SIGKILL)
+            p.wait(5)
+            obs.wait_until(lambda s: not s.status & m.STATUS_MOVING, 5.0)
+            time.sleep(0.3)
+        finally:
+            if p.poll() is None:
+                p.kill()
+            unsub()
+        events = obs.safety_events()[n_ev:]
+    wd = [e for e in events if e.rule == m.SafetyRule.WATCHDOG and "expired" in e.reason]
+    assert wd, f"no watchdog event: {[e.reason for e in events]}"
+    timeout_s = 0.1
+    t_last_cmd = wd[0].stamp_s - timeout_s  # within one tick of the last command's arrival
+    t = np.array([s.stamp_s for s in states])
+    dq = np.array([np.max(np.abs(s.dq_rad_s)) for s in states])
+    moving_before = dq[(t > t_last_cmd - 0.05) & (t < t_last_cmd)]
+    assert moving_before.size and moving_before.max() > 0.2, "the arm was moving when the client died"
+    after = dq[t >= t_last_cmd + 0.150]
+    print(f"\nwatchdog: expired at t={wd[0].stamp_s:.3f} s; max |dq| 150 ms after the last command "
+          f"{after[:5].max() if after.size else float('nan'):.2e} rad/s; first still state "
+          f"{(t[(t > t_last_cmd) & (dq < 1e-2)][0] - t_last_cmd) * 1e3:.0f} ms after it")
+    assert after.size > 0 and after[0] < 1e-2, f"joint speed {after[0]:.3f} rad/s 150 ms after the last command"
+    assert not any(s.protective_stop for s in states[-5:]), "the watchdog brakes, it does not latch"
+
+
+def test_step_on_a_realtime_daemon_is_refused(rt_daemon) -> None:
+    with rt_daemon.client() as c, pytest.raises(LifecycleError, match="realtime"):
+        c.step(1)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_signal_stops_the_daemon_cleanly(daemon_factory, sig) -> None:
+    d = daemon_factory("--hardware", "fake", "--clock", "realtime", robot_id="hil_sig")
+    with d.client() as c:
+        c.wait_state()
+        rc = d.stop(sig)
+        deadline = time.monotonic() + 5.0
+        while c.daemon_alive and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not c.daemon_alive, "the liveliness token is withdrawn"
+    assert rc == 0, d.log()[-2000:]
+    assert "stopped cleanly" in d.log()
+    assert "Traceback" not in d.log()
+
+
+def test_client_without_daemon_fails_fast_and_clearly(tcp_port) -> None:
+    t0 = time.monotonic()
+    with pytest.raises(NotConnectedError) as e:
+        RobotClient.connect("nobody", [f"tcp/127.0.0.1:{tcp_port}"], timeout_s=2.0)
+    elapsed = time.monotonic() - t0
+    msg = str(e.value)
+    assert "nobody" in msg and str(tcp_port) in msg and "pdlor daemon" in msg
+    assert elapsed < 5.0
+
+
+def test_two_clients_share_one_daemon(rt_daemon) -> None:
+    with rt_daemon.client() as a, rt_daemon.client() as b:
+        ta = a.wait_state().tick
+        tb = b.wait_state(newer_than_tick=ta).tick
+        assert tb > ta
+        done = threading.Event()
+        b.subscribe_state(lambda s: done.set())
+        assert done.wait(2.0)
