@@ -364,6 +364,9 @@ class Ur10RtdeArm(Arm):
                 dash.disconnect()
             except RuntimeError:
                 pass
+        t_end = time.monotonic() + 1.0  # the unlock shows in the next RTDE packages
+        while self._receiver().isProtectiveStopped() and time.monotonic() < t_end:
+            time.sleep(0.005)
         self._check_safety("recover")
         ctl = self._ctl
         if ctl is None or not ctl.isConnected():

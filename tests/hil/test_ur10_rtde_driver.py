@@ -1,0 +1,182 @@
+"""pdlor's real UR10 driver (Ur10RtdeArm over ur_rtde) against the simulated controller,
+started as its own process (``pdlor sim ur10``) on a random loopback address, as a real robot
+would be reached. The driver cannot share a process with the controller: ur_rtde's
+constructors hold the GIL while they wait for the controller's answers."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from pdlor.drivers.base import RobotMode, SafetyMode
+from pdlor.drivers.ur10_rtde import Ur10RtdeArm, Ur10RtdeConfig
+from pdlor.errors import LifecycleError, LimitViolation, NotConnectedError, SafetyStop
+from pdlor.geometry import Pose
+
+pytestmark = [pytest.mark.hil, pytest.mark.slow]
+
+Q_HOME = np.array([-2.9586, -1.8456, 2.1917, -1.9169, -1.5708, -1.3878])
+
+
+def start_sim(extra: list[str] | None = None) -> tuple[subprocess.Popen, str]:
+    for _ in range(10):
+        host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
+        p = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host,
+                              "--unlock-delay-s", "0.3", *(extra or [])],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        assert p.stdout is not None
+        line = p.stdout.readline()
+        if line.startswith("pdlor sim ur10: URControl"):
+            return p, host
+        p.wait(5)
+    raise RuntimeError("could not start the simulated controller")
+
+
+def stop_sim(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(5)
+
+
+@pytest.fixture(scope="module")
+def sim():  # noqa: ANN201
+    p, host = start_sim()
+    yield p, host
+    stop_sim(p)
+
+
+@pytest.fixture
+def arm(sim):  # noqa: ANN001, ANN201
+    _, host = sim
+    a = Ur10RtdeArm(Ur10RtdeConfig(host=host))
+    yield a
+    a.shutdown()
+
+
+def wait_still(arm: Ur10RtdeArm, timeout_s: float = 6.0) -> None:
+    time.sleep(0.05)
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if np.max(np.abs(arm.read().dq_rad_s)) < 1e-3:
+            return
+        time.sleep(0.02)
+    raise AssertionError("arm did not come to rest")
+
+
+def test_lifecycle_read_and_command_gating(arm: Ur10RtdeArm) -> None:
+    with pytest.raises(LifecycleError):
+        arm.read()
+    arm.configure()
+    st = arm.read()
+    assert st.robot_mode is RobotMode.RUNNING and st.safety_mode is SafetyMode.NORMAL
+    assert st.q_rad.shape == (6,) and st.tcp_pose_b.frame == "base" and st.tcp_pose_b.child == "tool0"
+    from pdlor.kinematics import UR10Kinematics
+
+    np.testing.assert_allclose(st.tcp_pose_b.matrix(), UR10Kinematics().fk(st.q_rad, "tool0"), atol=1e-5)
+    with pytest.raises(LifecycleError):
+        arm.servo_joint(st.q_rad)  # INACTIVE: commands refused
+    arm.activate()
+    with pytest.raises(LimitViolation):
+        arm.servo_joint(np.full(6, np.nan))
+    with pytest.raises(LimitViolation):
+        arm.move_joint(st.q_rad, speed_rad_s=10.0)
+    arm.deactivate()
+    assert arm.read().q_rad.shape == (6,)
+
+
+def test_move_joint_move_pose_and_stop(arm: Ur10RtdeArm) -> None:
+    arm.activate()
+    arm.move_joint(Q_HOME, 1.0, 2.0)
+    wait_still(arm)
+    q1 = Q_HOME + np.array([0.15, -0.1, 0.1, 0.0, 0.1, 0.2])
+    arm.move_joint(q1, 1.0, 1.4)  # asynchronous: returns at once
+    assert np.max(np.abs(arm.read().q_rad - q1)) > 0.05
+    wait_still(arm)
+    np.testing.assert_allclose(arm.read().q_rad, q1, atol=1e-3)
+    T = arm.read().tcp_pose_b.matrix()
+    T[:3, 3] += [0.03, -0.02, 0.05]
+    arm.move_pose(Pose.from_matrix(T, "base", "tool0"), 0.1, 0.5)
+    wait_still(arm)
+    np.testing.assert_allclose(arm.read().tcp_pose_b.position_m, T[:3, 3], atol=1e-3)
+    with pytest.raises(LimitViolation):
+        T2 = T.copy()
+        T2[:3, 3] = [3.0, 0.0, 0.0]
+        arm.move_pose(Pose.from_matrix(T2, "base", "tool0"))
+    arm.speed_joint(np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0)
+    time.sleep(0.4)
+    assert abs(arm.read().dq_rad_s[0] - 0.2) < 0.02
+    arm.stop(3.0)
+    wait_still(arm)
+
+
+def test_servo_joint_at_500hz(arm: Ur10RtdeArm) -> None:
+    arm.activate()
+    arm.move_joint(Q_HOME, 1.0, 2.0)
+    wait_still(arm)
+    period = 0.002
+    t_next = time.perf_counter()
+    target = Q_HOME.copy()
+    for i in range(500):
+        target = Q_HOME + np.array([0.1, 0, 0, 0, 0, 0.1]) * np.sin(np.pi * i / 500)
+        arm.servo_joint(target)
+        t_next += period
+        while time.perf_counter() < t_next:
+            pass
+    arm.servo_joint(target)
+    time.sleep(0.5)
+    np.testing.assert_allclose(arm.read().q_rad, target, atol=2e-3)
+    arm.stop()
+
+
+def test_protective_stop_raises_safety_stop_then_recovers(arm: Ur10RtdeArm) -> None:
+    arm.activate()
+    # The controller runs in another process; ask it for a protective stop (as a collision
+    # would cause) through ur_rtde's triggerProtectiveStop on the driver's own control link.
+    arm._ctl.triggerProtectiveStop()
+    t_end = time.monotonic() + 2.0
+    while arm.read().safety_mode is not SafetyMode.PROTECTIVE_STOP and time.monotonic() < t_end:
+        time.sleep(0.01)
+    assert arm.read().safety_mode is SafetyMode.PROTECTIVE_STOP
+    with pytest.raises(SafetyStop):
+        arm.move_joint(Q_HOME)
+    with pytest.raises(SafetyStop):
+        arm.servo_joint(Q_HOME)
+    time.sleep(0.35)
+    arm.recover()
+    assert arm.read().safety_mode is SafetyMode.NORMAL
+    arm.move_joint(Q_HOME, 1.0, 2.0)
+    wait_still(arm)
+    np.testing.assert_allclose(arm.read().q_rad, Q_HOME, atol=1e-3)
+
+
+def test_dead_controller_raises_not_connected() -> None:
+    p, host = start_sim()
+    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host))
+    try:
+        arm.activate()
+        arm.read()
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(5)
+        t_end = time.monotonic() + 5.0
+        with pytest.raises(NotConnectedError):
+            while time.monotonic() < t_end:
+                arm.read()
+                arm.servo_joint(Q_HOME)
+                time.sleep(0.01)
+    finally:
+        arm.shutdown()
+        stop_sim(p)
+    arm2 = Ur10RtdeArm(Ur10RtdeConfig(host=host))
+    with pytest.raises(NotConnectedError):
+        arm2.configure()  # nobody listens there any more
