@@ -338,7 +338,10 @@ class RobotClient:
                 self._state_cond.wait(min(left, 0.1))
 
     # ------------------------------------------------------------------ camera
-    def _subscribe_camera(self) -> None:
+    def subscribe_camera(self) -> None:
+        """Start receiving camera frames (colour, depth, intrinsics). :meth:`camera_frame` does
+        it on first use; call it first in lockstep, before asking for a frame with a step."""
+        self._require_open()
         if self._camera_subscribed:
             return
         s = self._session
@@ -378,8 +381,7 @@ class RobotClient:
         """The latest colour + depth pair (same capture), waiting up to ``timeout_s`` for one
         (newer than sequence ``newer_than`` if given). The first call subscribes to the camera
         keys; in lockstep ask for frames with ``step(..., render=True)``."""
-        self._require_open()
-        self._subscribe_camera()
+        self.subscribe_camera()
         deadline = time.monotonic() + timeout_s
         with self._frame_cond:
             while self._latest_frame is None or (newer_than is not None and self._latest_frame.sequence <= newer_than):

@@ -373,9 +373,12 @@ class ControlLoop:
 
     def apply(self, key: str, msg: m.Message, now_s: float) -> tuple[bool, str]:
         """Apply one command now (loop thread only). Returns (accepted, reason)."""
+        deferred = False
         try:
             reason = self._apply(msg, now_s)
             ok = True
+            if reason is None:  # acknowledged later (a reset is decided on the next check)
+                deferred, reason = True, ""
         except (LimitViolation, LifecycleError, SafetyStop, ConfigError) as e:
             ok, reason = False, str(e)
         except PdlorError as e:
@@ -391,7 +394,7 @@ class ControlLoop:
             c.rejected_by_key[key] += 1
             c.last_rejected_reason = f"{key}: {reason}"
             log.info("rejected %s on %s: %s", msg.TYPE.name, key, reason)
-        if not ok or msg.TYPE not in _STREAMING:
+        if not deferred and (not ok or msg.TYPE not in _STREAMING):
             self._publish_ack(m.CommandAck(int(msg.TYPE), ok, msg.seq, reason, stamp_s=now_s))
         return ok, reason
 
@@ -407,7 +410,7 @@ class ControlLoop:
             want = " or ".join(x.value for x in modes)
             raise LifecycleError(f"{what} needs controller {want} (now {self.pipe.mode.value})")
 
-    def _apply(self, msg: m.Message, now_s: float) -> str:
+    def _apply(self, msg: m.Message, now_s: float) -> str | None:
         p = self.pipe
         t = msg.TYPE
         if t in _MOTION:
@@ -462,7 +465,7 @@ class ControlLoop:
             if not p.safety.latched and not self._estop:
                 return "nothing to reset"
             self._reset_requested = ("cmd/reset_protective_stop", msg.seq)
-            return "reset requested"
+            return None  # acknowledged by _finish_reset on this tick
         if t == m.MsgType.EMERGENCY_STOP:
             reason = "emergency stop" + (f": {msg.reason}" if msg.reason else "")  # type: ignore[attr-defined]
             self._estop = True

@@ -112,3 +112,11 @@ def rt_daemon() -> Iterator[DaemonProcess]:
     d = start_daemon("--hardware", "sim", "--clock", "realtime", "--no-camera", robot_id="hil_rt")
     yield d
     d.stop()
+
+
+@pytest.fixture(scope="module")
+def ls_daemon() -> Iterator[DaemonProcess]:
+    """A lockstep daemon on simulated hardware, camera frames on request (one per module)."""
+    d = start_daemon("--hardware", "sim", "--clock", "lockstep", "--lockstep-camera", "request", robot_id="hil_ls")
+    yield d
+    d.stop()

@@ -1,0 +1,159 @@
+"""Lockstep daemons over real Zenoh: deterministic stepping, commands carried by step
+requests, camera frames on request (through Zenoh shared memory), malformed step requests,
+and the safety rules that need physics: the force limit (pegs driven into a tool flange) and
+the workspace box (a joint move whose path leaves the box), latched until reset."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from pdlor import messages as m
+from pdlor.errors import LimitViolation
+
+pytestmark = pytest.mark.hil
+
+
+def _script(c) -> list[np.ndarray]:  # noqa: ANN001
+    """A fixed sequence of commands and steps; returns the joint state after each step."""
+    out = []
+    r = c.step(5)
+    q0 = r.arm.q_rad.copy()
+    out.append(r.arm.q_rad)
+    r = c.step(150, m.MoveJoint(q0 + np.array([0.2, -0.1, 0.15, 0.0, 0.1, -0.2])))
+    out.append(r.arm.q_rad)
+    for i in range(40):  # a servo stream, one command per tick
+        r = c.step(1, m.ServoJoint(r.arm.q_rad + np.array([0.002, 0.0, 0.0, 0.001 * (i % 3), 0.0, 0.0])))
+        out.append(r.arm.q_rad)
+    p = r.arm.tcp_pose_b.copy()
+    p[2] -= 0.03
+    r = c.step(300, m.MovePose(p))
+    out.append(r.arm.q_rad)
+    out.append(r.arm.tcp_pose_b)
+    out.append(r.wrench.wrench_ft)
+    return out
+
+
+@pytest.mark.slow
+def test_same_commands_give_the_same_states(daemon_factory) -> None:
+    a = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_a")
+    b = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_b")
+    with a.client() as ca, b.client() as cb:
+        ra = _script(ca)
+        rb = _script(cb)
+        ticks = ca.info()["counters"]["ticks"]
+    assert ticks == 5 + 150 + 40 + 300
+    assert not np.allclose(ra[0], ra[-3]), "the script moves the arm"
+    for x, y in zip(ra, rb, strict=True):
+        assert np.array_equal(x, y), f"lockstep runs diverge: {x} vs {y}"
+
+
+def test_step_advances_simulated_time_exactly(ls_daemon) -> None:
+    with ls_daemon.client() as c:
+        r0 = c.step(1)
+        r1 = c.step(250)
+        assert r1.arm.tick - r0.arm.tick == 250
+        assert r1.arm.stamp_s - r0.arm.stamp_s == pytest.approx(0.5, abs=1e-9)
+        assert r1.arm.status & m.STATUS_LOCKSTEP
+        # nothing moves between steps
+        time.sleep(0.2)
+        assert c.info()["counters"]["ticks"] == r1.arm.tick
+
+
+def test_camera_frame_on_request(ls_daemon) -> None:
+    with ls_daemon.client() as c:
+        c.subscribe_camera()
+        time.sleep(0.2)
+        c.step(1, render=True)
+        f = c.camera_frame(timeout_s=20.0)
+        K = f.intrinsics
+        assert f.color_rgb.shape == (K.height, K.width, 3) and f.color_rgb.dtype == np.uint8
+        assert f.depth_m.shape == (K.height, K.width) and f.depth_m.dtype == np.float32
+        valid = f.depth_m[f.depth_m > 0]
+        assert valid.size > 0.5 * f.depth_m.size and np.all(np.isfinite(valid))
+        assert 0.2 < float(np.median(valid)) < 6.0
+        assert f.color_rgb.std() > 5.0, "a real render, not a blank image"
+
+
+def test_malformed_step_request_is_answered_and_counted(ls_daemon) -> None:
+    with ls_daemon.client() as c:
+        before = c.info()["counters"]["malformed_by_key"].get("step", 0)
+        bad = m.StepRequest(3).encode()[:-2]
+        from pdlor.transport import open_session
+
+        raw = open_session(connect=[ls_daemon.endpoint])
+        reply = None
+        for r in raw.get(m.keys(ls_daemon.robot_id).step, payload=bad, timeout=5.0):
+            reply = m.decode(r.ok.payload.to_bytes())
+        raw.close()
+        assert isinstance(reply, m.ErrorReply) and reply.code == m.ErrorCode.MALFORMED and reply.reason
+        assert c.info()["counters"]["malformed_by_key"]["step"] == before + 1
+        # a rejected embedded command steps nothing
+        t = c.step(1).arm.tick
+        with pytest.raises(LimitViolation, match="rejected|limit"):
+            c.step(10, m.MoveJoint(np.full(6, 9.0)))
+        assert c.step(1).arm.tick == t + 1
+
+
+def _step_until(c, pred, n: int = 10, max_ticks: int = 3000):  # noqa: ANN001, ANN202
+    r = c.step(1)
+    for _ in range(max_ticks // n):
+        if pred(r):
+            return r
+        r = c.step(n)
+    raise AssertionError(f"condition not reached in {max_ticks} ticks; last safety: {r.safety}")
+
+
+def test_force_limit_trips_a_latched_protective_stop(daemon_factory) -> None:
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_force")
+    with d.client() as c:
+        r = c.step(5)
+        p = r.arm.tcp_pose_b.copy()
+        p[2] = 0.05  # tool0 well below the rack top: the pegs hit the middle tool flange
+        c.step(1, m.MovePose(p, speed_m_s=0.05))
+        r = _step_until(c, lambda r: r.safety.latched)
+        assert r.safety.rule == m.SafetyRule.FORCE_LIMIT and "force" in r.safety.reason
+        assert r.arm.protective_stop and r.arm.safety_mode == 3  # UR PROTECTIVE_STOP
+        time.sleep(0.2)
+        ev = [e for e in c.safety_events() if e.rule == m.SafetyRule.FORCE_LIMIT]
+        assert ev and ev[0].latched, "the trip is reported on Zenoh"
+        # latched: motion is refused and the state says so. (What the arm does after a hard
+        # impact is the simulator's contact business; the stop must not clear by itself.)
+        r = c.step(200)
+        assert r.arm.protective_stop and r.safety.latched
+        with pytest.raises(LimitViolation, match="protective stop"):
+            c.step(1, m.MoveJoint(r.arm.q_rad + 0.01))
+        # reset (in lockstep it rides on a step): accepted once the contact force is under the
+        # limit, else refused with the reason, and the stop stays latched
+        r = c.step(1, m.ResetProtectiveStop())
+        time.sleep(0.2)
+        if r.safety.latched:
+            assert c.last_rejection is not None and "persists" in c.last_rejection.reason
+            assert r.arm.protective_stop and r.arm.safety_mode == 3
+        else:
+            assert not r.arm.protective_stop and r.arm.safety_mode == 1
+
+
+def test_workspace_box_trips_when_the_path_leaves_it(daemon_factory) -> None:
+    # tool0/flange start at x = 0.45 m, 0.515 m from the base axis; turning joint 0 swings the
+    # flange along a circle through x = 0.515 m, outside a box that ends at x = 0.49 m, while
+    # the move's end point is inside it (so the command itself is accepted).
+    cfg = "[pipeline.safety]\nworkspace_max_b_m = [0.49, 1.3, 1.5]\n"
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_box",
+                       config_text=cfg)
+    with d.client() as c:
+        r = c.step(5)
+        assert not r.safety.latched
+        c.step(1, m.MoveJoint(r.arm.q_rad + np.array([-1.0, 0, 0, 0, 0, 0])))
+        r = _step_until(c, lambda r: r.safety.latched)
+        assert r.safety.rule == m.SafetyRule.WORKSPACE and "workspace" in r.safety.reason
+        assert r.arm.safety_mode == 3 and r.arm.protective_stop
+        r = c.step(300)
+        assert r.arm.protective_stop and np.max(np.abs(r.arm.dq_rad_s)) < 1e-2
+        r = c.step(1, m.ResetProtectiveStop())  # still outside the box: refused
+        assert r.safety.latched and r.arm.protective_stop and r.arm.safety_mode == 3
+        time.sleep(0.2)
+        assert c.last_rejection is not None and "persists" in c.last_rejection.reason
+        assert "workspace" in c.last_rejection.reason
