@@ -3,10 +3,12 @@
 Per connection: one reader thread answers every request with exactly one reply (clients block
 on it), keeps that connection's output recipe and its input recipes (ids 1, 2, 3 ... in the
 order they were accepted, per connection), and applies ``U`` packages to the controller's
-inputs. After ``S`` the reply goes out first, then a stream thread sends one ``U`` package per
-due controller cycle (``control_hz / frequency`` cycles apart, so 500 Hz sends every 2 ms
-cycle). If the controller cycle stalls, the stream keeps sending the last state every
-``stale_resend_s`` so that no client ever sees a 2.5 s gap (SDU's ur_rtde disconnects then).
+inputs. After ``S`` the reply goes out first; from then on the controller's cycle pushes one
+``U`` package per due cycle (``control_hz / frequency`` cycles apart, so 500 Hz sends every
+2 ms cycle) through :meth:`RtdeServer.on_cycle`, without blocking: a client that does not read
+loses packages (as on the real controller) rather than stalling the cycle. If the controller
+cycle stalls, a resend thread keeps sending the last state every ``stale_resend_s`` so that no
+client ever sees a 2.5 s gap (SDU's ur_rtde disconnects then).
 
 Input ownership is server-wide: a field that one connection has in an accepted input recipe is
 ``IN_USE`` for every other connection until the owner disconnects. Fields may overlap between
@@ -26,7 +28,8 @@ import logging
 import math
 import socket
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -133,13 +136,46 @@ class _Connection:
     inputs: dict[int, _InputRecipe] = field(default_factory=dict)
     next_input_id: int = 1
     owned: set[str] = field(default_factory=set)
-    stream_thread: threading.Thread | None = None
-    stream_stop: threading.Event = field(default_factory=threading.Event)
+    streaming: bool = False
+    step_cycles: float = 1.0
+    next_cycle: float = 0.0
+    last_send_s: float = 0.0
+    pending: bytes = b""
+    skipped: int = 0
     closed: bool = False
 
     def send(self, data: bytes) -> None:
+        """Blocking send of a reply (after any partly sent data package)."""
         with self.send_lock:
+            if self.pending:
+                self.sock.sendall(self.pending)
+                self.pending = b""
             self.sock.sendall(data)
+
+    def push(self, make: Callable[[], bytes]) -> bool:
+        """Non-blocking send of one data package; False if it had to be skipped."""
+        if not self.send_lock.acquire(blocking=False):
+            self.skipped += 1
+            return False
+        try:
+            sock = self.sock
+            if self.pending:
+                n = sock.send(self.pending, socket.MSG_DONTWAIT)
+                self.pending = self.pending[n:]
+                if self.pending:
+                    self.skipped += 1
+                    return False
+            pkg = make()
+            n = sock.send(pkg, socket.MSG_DONTWAIT)
+            if n < len(pkg):
+                self.pending = pkg[n:]
+            self.last_send_s = time.monotonic()
+            return True
+        except BlockingIOError:
+            self.skipped += 1
+            return False
+        finally:
+            self.send_lock.release()
 
 
 class RtdeServer:
@@ -159,7 +195,9 @@ class RtdeServer:
         self._conns: list[_Connection] = []
         self._listener: socket.socket | None = None
         self._accept_thread: threading.Thread | None = None
+        self._resend_thread: threading.Thread | None = None
         self._threads: list[threading.Thread] = []
+        self._streaming: tuple[_Connection, ...] = ()
         self._running = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -178,6 +216,8 @@ class RtdeServer:
         self._running = True
         self._accept_thread = threading.Thread(target=self._accept_loop, name=f"rtde-accept:{self.port}", daemon=True)
         self._accept_thread.start()
+        self._resend_thread = threading.Thread(target=self._resend_loop, name=f"rtde-resend:{self.port}", daemon=True)
+        self._resend_thread.start()
 
     def stop(self) -> None:
         self._running = False
@@ -191,8 +231,9 @@ class RtdeServer:
             conns = list(self._conns)
         for c in conns:
             self._close(c)
-        if self._accept_thread is not None:
-            self._accept_thread.join(2.0)
+        for t0 in (self._accept_thread, self._resend_thread):
+            if t0 is not None:
+                t0.join(2.0)
         for t in list(self._threads):
             t.join(2.0)
 
@@ -236,15 +277,13 @@ class RtdeServer:
             conn.owned.clear()
             if conn in self._conns:
                 self._conns.remove(conn)
-        conn.stream_stop.set()
+            conn.streaming = False
+            self._streaming = tuple(c for c in self._streaming if c is not conn)
         try:
             conn.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
         conn.sock.close()
-        t = conn.stream_thread
-        if t is not None and t is not threading.current_thread():
-            t.join(1.0)
 
     def _serve(self, conn: _Connection) -> None:
         reader = rc.PackageReader()
@@ -321,7 +360,7 @@ class RtdeServer:
             return
         if not (math.isfinite(freq) and 0.0 < freq <= self.max_frequency_hz):
             freq = self.max_frequency_hz
-        was_streaming = conn.stream_thread is not None
+        was_streaming = conn.streaming
         if was_streaming:
             self._stop_stream(conn)
         conn.output = rc.Recipe(1, tuple(names), tuple(types))
@@ -399,49 +438,54 @@ class RtdeServer:
     def _start_stream(self, conn: _Connection) -> bool:
         if conn.output is None:
             return False
-        if conn.stream_thread is not None:
+        if conn.streaming:
             return True
-        conn.stream_stop.clear()
-        t = threading.Thread(target=self._stream, args=(conn,), name=f"rtde-stream:{conn.peer}", daemon=True)
-        conn.stream_thread = t
-        t.start()
+        snap, _ = self.backend.wait_cycle(0, 0.0)
+        conn.step_cycles = self.backend.control_hz / conn.frequency_hz
+        conn.next_cycle = float(snap["_cycle"]) + conn.step_cycles
+        conn.last_send_s = time.monotonic()
+        with self._lock:
+            if conn.closed:
+                return False
+            conn.streaming = True
+            self._streaming = (*self._streaming, conn)
         return True
 
     def _stop_stream(self, conn: _Connection) -> None:
-        t = conn.stream_thread
-        if t is None:
-            return
-        conn.stream_stop.set()
-        if t is not threading.current_thread():
-            t.join(1.0)
-        conn.stream_thread = None
+        with self._lock:
+            conn.streaming = False
+            self._streaming = tuple(c for c in self._streaming if c is not conn)
 
-    def _stream(self, conn: _Connection) -> None:
-        recipe = conn.output
-        getters = conn.output_getters
-        assert recipe is not None
-        backend = self.backend
-        step = backend.control_hz / conn.frequency_hz  # controller cycles per package
-        snap, _ = backend.wait_cycle(0, 0.0)
-        target = float(snap["_cycle"]) + step
-        stop = conn.stream_stop
-        stale = self.stale_resend_s
-        while not stop.is_set():
-            snap, fresh = backend.wait_cycle(math.ceil(target - 1e-9), stale)
-            if stop.is_set():
-                break
-            try:
-                pkg = recipe.pack_flat(flatten_snapshot(snap, getters))
-                conn.send(pkg)
-            except OSError:
-                break
-            except Exception:  # noqa: BLE001 - a bad value must not kill the stream silently
-                log.exception("rtde %s: cannot pack the output recipe", conn.peer)
-                break
-            if fresh:
-                target += step
-                c = snap["_cycle"]
-                if target <= c:  # fell behind (slow client or machine): skip, send the newest
-                    target = c + step
-        if not stop.is_set():
-            self._close(conn)
+    def _push(self, conn: _Connection, snap: Snapshot) -> None:
+        recipe, getters = conn.output, conn.output_getters
+        if recipe is None:
+            return
+        try:
+            conn.push(lambda: recipe.pack_flat(flatten_snapshot(snap, getters)))
+        except OSError:
+            threading.Thread(target=self._close, args=(conn,), daemon=True).start()
+        except Exception:  # noqa: BLE001 - a bad value must not pass silently
+            log.exception("rtde %s: cannot pack the output recipe; closing", conn.peer)
+            threading.Thread(target=self._close, args=(conn,), daemon=True).start()
+
+    def on_cycle(self, snap: Snapshot) -> None:
+        """Called by the controller after each cycle: send to every stream that is due."""
+        c = snap["_cycle"]
+        for conn in self._streaming:
+            if c + 1e-9 >= conn.next_cycle:
+                conn.next_cycle += conn.step_cycles
+                if conn.next_cycle <= c:  # fell behind: skip to the newest
+                    conn.next_cycle = c + conn.step_cycles
+                self._push(conn, snap)
+
+    def _resend_loop(self) -> None:
+        """Keep every stream alive while the controller cycle stalls (stale state)."""
+        period = self.stale_resend_s
+        while self._running:
+            time.sleep(period / 2.0)
+            now = time.monotonic()
+            stale = [c for c in self._streaming if now - c.last_send_s > period]
+            if stale:
+                snap, _ = self.backend.wait_cycle(0, 0.0)
+                for conn in stale:
+                    self._push(conn, snap)

@@ -118,6 +118,11 @@ class Ur10ControllerConfig:
             raise ConfigError("stale_resend_s must be in (0, 2) s")
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3-vector cross product (numpy's np.cross costs ~20 us per call)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _default_payload(world: SimWorld) -> tuple[float, np.ndarray]:
     """Mass and tool0-frame centre of gravity of everything beyond the F/T measurement plane."""
     cfg = world.config
@@ -307,7 +312,10 @@ class Ur10Controller:
             self._read_state()
             self._check_safety()
             self._exec_time_ms = (time.perf_counter() - t_start) * 1e3
-            self._publish()
+            snap = self._publish()
+        srv = self.rtde
+        if srv is not None:
+            srv.on_cycle(snap)
 
     def _read_state(self) -> None:
         arm = self.arm
@@ -324,7 +332,7 @@ class Ur10Controller:
         J = self.kin.jacobian(self.q, "tool0")
         tw = J @ self.dq
         r = self.T_base_tcp[:3, 3] - self.T_base_tool0[:3, 3]
-        tw[:3] = tw[:3] + np.cross(tw[3:], r)
+        tw[:3] = tw[:3] + _cross(tw[3:], r)
         self.tcp_speed_b = tw
         # F/T
         if self.ft is not None:
@@ -337,7 +345,7 @@ class Ur10Controller:
         R = T_b_ft[:3, :3]
         w = raw - self._ft_bias - self._gravity_wrench_ft(R)
         f_b = R @ w[:3]
-        tau_b = R @ w[3:] + np.cross(T_b_ft[:3, 3] - self.T_base_tcp[:3, 3], f_b)
+        tau_b = R @ w[3:] + _cross(T_b_ft[:3, 3] - self.T_base_tcp[:3, 3], f_b)
         self.tcp_force_b = np.concatenate([f_b, tau_b])
         arm_safety = getattr(arm, "safety_mode", SafetyMode.NORMAL)
         self._arm_safety = int(arm_safety)
@@ -346,7 +354,7 @@ class Ur10Controller:
         """Wrench the payload's weight exerts on the sensor, in the ft_sensor frame."""
         f = R_b_ft.T @ (-self.payload_kg * self.gravity_b)
         c = self.payload_cog_m - self._T_tool0_ft[:3, 3]
-        return np.concatenate([f, np.cross(c, f)])
+        return np.concatenate([f, _cross(c, f)])
 
     def _check_safety(self) -> None:
         s = getattr(self.arm, "safety_mode", SafetyMode.NORMAL)
@@ -366,7 +374,7 @@ class Ur10Controller:
             if time.monotonic() - self._watchdog_stamp > wd[0]:
                 self.stop_program("RTDE watchdog: input_int_register not updated in time")
 
-    def _publish(self) -> None:
+    def _publish(self) -> Snapshot:
         q = self.q
         sm = self.safety_mode
         bits = 0
@@ -458,6 +466,7 @@ class Ur10Controller:
             snap["_cycle"] = self.cycle_count
             self._snapshot = snap
             self._cv.notify_all()
+        return snap
 
     # ================================================================== RtdeBackend
 
