@@ -192,6 +192,7 @@ class RtdeServer:
         self.stats = ServerStats()
         self._lock = threading.Lock()
         self._owners: dict[str, _Connection] = {}
+        self._claimed_at: dict[str, float] = {}
         self._conns: list[_Connection] = []
         self._listener: socket.socket | None = None
         self._accept_thread: threading.Thread | None = None
@@ -242,6 +243,11 @@ class RtdeServer:
         """Input field -> peer address of the connection that owns it (a copy)."""
         with self._lock:
             return {k: c.peer for k, c in self._owners.items()}
+
+    def claimed_at(self, name: str) -> float | None:
+        """When the current owner of input ``name`` claimed it (monotonic s); None if free."""
+        with self._lock:
+            return self._claimed_at.get(name) if name in self._owners else None
 
     @property
     def connection_count(self) -> int:
@@ -388,8 +394,10 @@ class RtdeServer:
                     types.append(t)
             ok = bool(names) and rc.NOT_FOUND not in types and rc.IN_USE not in types
             if ok:
+                now = time.monotonic()
                 for n in names:
                     self._owners[n] = conn
+                    self._claimed_at[n] = now
                     conn.owned.add(n)
         if not ok:
             self.stats.refused_requests += 1

@@ -553,8 +553,14 @@ class Ur10Controller:
             log.info("control script started (register offset %d)", emu.off)
 
     def _register_offset(self) -> int:
-        owners = self.rtde.owners if self.rtde is not None else {}
-        if "input_int_register_24" in owners and "input_int_register_0" not in owners:
+        """0, or 24 when the newest control client set its recipes up on the upper registers
+        (ur_rtde's FLAG_UPPER_RANGE_REGISTERS): the script's command register is the one
+        claimed last."""
+        if self.rtde is None:
+            return 0
+        t0 = self.rtde.claimed_at("input_int_register_0")
+        t24 = self.rtde.claimed_at("input_int_register_24")
+        if t24 is not None and (t0 is None or t24 > t0):
             return 24
         return 0
 

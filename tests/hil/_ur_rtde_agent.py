@@ -7,6 +7,7 @@ one JSON object per line on stdin; the agent answers one JSON line per request o
 
     {"op": "recv", "name": "r", "host": "127.0.0.5", "args": [...]}   -> RTDEReceiveInterface
     {"op": "ctl", "name": "c", "host": "127.0.0.5", "args": [...]}    -> RTDEControlInterface
+    {"op": "io", "name": "io", "host": "127.0.0.5"}                   -> RTDEIOInterface
     {"op": "dash", "name": "d", "host": "127.0.0.5"}                  -> DashboardClient (connected)
     {"op": "call", "name": "c", "method": "moveJ", "args": [...]}      -> {"ok": true, "result": ...}
     {"op": "servo", "name": "c", "q0": [...], "amp": [...], "seconds": 2.0, "hz": 500}
@@ -37,6 +38,7 @@ def _jsonable(v: object) -> object:
 def main() -> int:
     import dashboard_client
     import rtde_control
+    import rtde_io
     import rtde_receive
 
     objs: dict[str, object] = {}
@@ -52,6 +54,9 @@ def main() -> int:
                 result: object = True
             elif op == "ctl":
                 objs[req["name"]] = rtde_control.RTDEControlInterface(req["host"], *req.get("args", []))
+                result = True
+            elif op == "io":
+                objs[req["name"]] = rtde_io.RTDEIOInterface(req["host"], *req.get("args", []))
                 result = True
             elif op == "dash":
                 d = dashboard_client.DashboardClient(req["host"])

@@ -349,3 +349,34 @@ def test_vanished_client_frees_its_registers(sim) -> None:  # noqa: ANN001
     agent.request(op="ctl", name="c", host=ctrl.config.host)  # connects again, takes over the script
     home(agent)
     np.testing.assert_allclose(q_world(world), Q_START, atol=1e-3)
+
+
+def test_io_interface_alongside_control(sim) -> None:  # noqa: ANN001
+    _, ctrl, agent = sim
+    agent.request(op="io", name="io", host=ctrl.config.host)
+    assert agent.call("io", "setStandardDigitalOut", 3, True) is True
+    assert wait_until(lambda: agent.call("r", "getDigitalOutState", 3) is True, 2.0)
+    assert ctrl.digital_out_bits & (1 << 3)
+    assert agent.call("io", "setStandardDigitalOut", 3, False) is True
+    assert wait_until(lambda: not ctrl.digital_out_bits & (1 << 3), 2.0)
+    agent.call("io", "disconnect")
+    home(agent)
+
+
+def test_upper_range_registers(sim) -> None:  # noqa: ANN001
+    world, ctrl, agent = sim
+    agent.call("c", "disconnect")
+    upper = Agent()
+    try:
+        upper.request(op="ctl", name="c", host=ctrl.config.host, args=[-1.0, 1 | 8])  # UPLOAD | UPPER_RANGE
+        assert "input_int_register_24" in ctrl.rtde.owners
+        assert ctrl.emulator is not None and ctrl.emulator.off == 24
+        q1 = Q_START + np.array([0.0, 0.0, 0.0, 0.0, 0.0, -0.25])
+        assert upper.call("c", "moveJ", q1.tolist(), 1.0, 2.0) is True
+        np.testing.assert_allclose(q_world(world), q1, atol=1e-3)
+        upper.call("c", "stopScript")
+        upper.call("c", "disconnect")
+    finally:
+        upper.close()
+    agent.request(op="ctl", name="c", host=ctrl.config.host)
+    home(agent)
