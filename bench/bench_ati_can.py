@@ -7,7 +7,7 @@ No CAN wire time is modelled (a real 1 Mbit/s bus adds >= 0.25 ms per poll).
 
     .venv/bin/python bench/bench_ati_can.py [--polls 5000] [--paced-s 5]
 
-Prints p50/p99/max of back-to-back polls and, paced at 1 kHz (sleep + spin to each deadline,
+Prints p50/p99/max of back-to-back polls and, paced at 1 kHz (yielding spin to each deadline,
 no catch-up), the achieved polls/s and the share of polls that overran their 1 ms slot.
 Targets: p99 <= 1 ms across processes, >= 950 polls/s.
 """
@@ -30,12 +30,16 @@ from pdlor.sim_hardware.ati_sim import SimAtiNetCanOem
 
 
 def back_to_back(d: AtiCanForceTorque, n: int) -> np.ndarray:
+    """Per-poll times (us) of ``n`` polls; a timed-out poll counts with its full time."""
     for _ in range(200):
         d.read()
     out = np.empty(n)
     for i in range(n):
         t = time.perf_counter()
-        d.read()
+        try:
+            d.read()
+        except TimeoutError:
+            pass  # counted in d.timeouts, reported
         out[i] = time.perf_counter() - t
     return out * 1e6
 
@@ -59,10 +63,8 @@ def paced(d: AtiCanForceTorque, seconds: float, rate_hz: float = 1000.0) -> tupl
             overruns += 1
             nxt = now  # no catch-up
             continue
-        if nxt - now > 3e-4:
-            time.sleep(nxt - now - 2.5e-4)
-        while time.perf_counter() < nxt:
-            pass
+        while time.perf_counter() < nxt:  # spin (yielding): sleep() overshoots ~0.1-1 ms here
+            time.sleep(0)
     elapsed = time.perf_counter() - t0
     return done / elapsed, overruns / n, timeouts
 
@@ -86,7 +88,9 @@ def main() -> int:
         d = AtiCanForceTorque(AtiCanConfig(read_timeout_s=0.05), bus=db)
         d.configure()
         lat = back_to_back(d, a.polls)
+        t_b2b = d.timeouts
         report("virtual, in-process", lat, *paced(d, a.paced_s))
+        print(f"{'':28} back-to-back timeouts (50 ms): {t_b2b}")
         d.shutdown()
     sb.shutdown()
     db.shutdown()
@@ -104,7 +108,9 @@ def main() -> int:
         d = AtiCanForceTorque(cfg)
         d.configure()
         lat = back_to_back(d, a.polls)
+        t_b2b = d.timeouts
         report("pdlor_zenoh, 2 processes", lat, *paced(d, a.paced_s))
+        print(f"{'':28} back-to-back timeouts (50 ms): {t_b2b}")
         d.shutdown()
     finally:
         proc.terminate()

@@ -10,6 +10,11 @@ Frames it does not expect (other ids, wrong lengths, late answers) are counted a
 never uses its own frames (the Set Active Calibration request and echo are identical): frames
 that python-can marks ``is_rx=False`` are skipped.
 
+Limit of the protocol: answers carry no sequence number. Late answers that are already queued
+when the next poll starts are drained and counted, but a pair that arrives late *after* the
+next request went out is indistinguishable from the fresh answer, so the sample after a timeout
+can be one poll period old.
+
 Units: the returned :class:`~pdlor.drivers.base.Wrench` is in N and N*m in frame ``ft_sensor``,
 whatever units the calibration uses (converted here, at the driver edge).
 """
