@@ -677,10 +677,21 @@ class Ur10Controller:
 
     @property
     def joint_torques(self) -> np.ndarray:
-        """Gravity torques of the arm at the current q (N m); no dynamics or contact terms."""
-        import pinocchio as pin
+        """UR get_joint_torques: joint torques corrected by what the arm itself needs (gravity,
+        dynamics), i.e. the torques due to the external wrench at the TCP: ``J_tcp^T w_ext``
+        (N m). In free space about zero."""
+        J = self._jacobian_tcp(self.q)
+        return J.T @ self.tcp_force_b
 
-        return np.asarray(pin.computeGeneralizedGravity(self.kin.model, self.kin.data, self.q), dtype=np.float64)
+    def _jacobian_tcp(self, q: np.ndarray) -> np.ndarray:
+        """6x6 Jacobian of the TCP point, ``[linear; angular]`` in base."""
+        J = self.kin.jacobian(q, "tool0")
+        T = self.kin.fk(q, "tool0")
+        r = T[:3, :3] @ self._T_tool0_tcp[:3, 3]
+        rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+        Jt = J.copy()
+        Jt[:3] = J[:3] - rx @ J[3:]  # v_tcp = v_tool0 + w x r
+        return Jt
 
     def arm_motion_done(self) -> bool:
         done = getattr(self.arm, "motion_done", None)
@@ -760,13 +771,7 @@ class Ur10Controller:
     def joint_velocity_for_twist(self, q: np.ndarray, twist_b: np.ndarray) -> np.ndarray:
         """Joint velocities that give the TCP the twist ``[v; w]`` (base frame) at ``q``
         (damped least squares, scaled down to the joint speed limits)."""
-        J = self.kin.jacobian(q, "tool0")
-        T = self.kin.fk(q, "tool0")
-        r = (T[:3, :3] @ self._T_tool0_tcp[:3, 3])
-        Jt = J.copy()
-        # v_tcp = v_tool0 + w x r  =>  J_lin_tcp = J_lin - [r]x J_ang
-        rx = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-        Jt[:3] = J[:3] - rx @ J[3:]
+        Jt = self._jacobian_tcp(q)
         lam2 = 1e-4
         dq = Jt.T @ np.linalg.solve(Jt @ Jt.T + lam2 * np.eye(6), twist_b)
         s = float(np.max(np.abs(dq) / self._dq_max))
