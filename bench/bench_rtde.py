@@ -11,7 +11,8 @@ the unmodified ur_rtde client:
    max|actual_q - target| over the last 0.5 s of the hold (target: within 1 mrad), and the lag
    error while the ramp runs (informational).
 
-Usage: ``.venv/bin/python bench/bench_rtde.py [--seconds 5]``. Prints one block of figures.
+Usage: ``.venv/bin/python bench/bench_rtde.py [--seconds 5] [--rt-priority 0]``. Prints one
+block of figures.
 """
 
 from __future__ import annotations
@@ -27,10 +28,11 @@ import time
 import numpy as np
 
 
-def start_sim() -> tuple[subprocess.Popen, str]:
+def start_sim(rt_priority: int = 0) -> tuple[subprocess.Popen, str]:
     for _ in range(10):
         host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
-        p = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host],
+        p = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host,
+                              "--rt-priority", str(rt_priority)],
                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         assert p.stdout is not None
         if p.stdout.readline().startswith("pdlor sim ur10: URControl"):
@@ -108,11 +110,13 @@ def bench_servo(host: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="receive measurement duration")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="SCHED_FIFO priority for the simulator's cycle thread (0: normal scheduling)")
     a = ap.parse_args(argv)
-    p, host = start_sim()
+    p, host = start_sim(a.rt_priority)
     try:
-        print(f"pdlor sim ur10 on {host} (own process), ur_rtde client in this process, "
-              f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+        print(f"pdlor sim ur10 on {host} (own process, rt priority {a.rt_priority}), ur_rtde client "
+              f"in this process, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
         bench_receive(host, a.seconds)
         bench_servo(host)
     finally:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -223,6 +224,7 @@ class Ur10Controller:
         self._thread: threading.Thread | None = None
         self._running = False
         self._exec_time_ms = 0.0
+        self.rt_priority = 0
         self.cycle_overruns = 0
 
         self.rtde: RtdeServer | None = None
@@ -238,9 +240,11 @@ class Ur10Controller:
 
     # ================================================================== lifecycle
 
-    def start(self, realtime: bool = True) -> Ur10Controller:
-        """Open the ports; with ``realtime`` also run the 500 Hz cycle thread."""
+    def start(self, realtime: bool = True, rt_priority: int = 0) -> Ur10Controller:
+        """Open the ports; with ``realtime`` also run the 500 Hz cycle thread (with
+        ``rt_priority`` > 0: as a SCHED_FIFO thread of that priority, Linux, needs privileges)."""
         cfg = self.config
+        self.rt_priority = int(rt_priority)
         try:
             self.rtde = RtdeServer(self, cfg.host, cfg.rtde_port, stale_resend_s=cfg.stale_resend_s)
             self.rtde.start()
@@ -278,6 +282,12 @@ class Ur10Controller:
         self.stop()
 
     def _run(self) -> None:
+        prio = self.rt_priority
+        if prio > 0:
+            try:  # Linux: a TID names one thread; needs CAP_SYS_NICE (root)
+                os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError) as e:
+                log.warning("cannot set SCHED_FIFO priority %d for the cycle thread: %s", prio, e)
         period = self.dt_s
         t_next = time.monotonic()
         while self._running:
@@ -797,6 +807,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--version", default="5.15.0.0", help="URControl version to claim")
     p.add_argument("--unlock-delay-s", type=float, default=5.0)
     p.add_argument("--duration-s", type=float, default=0.0, help="exit after this long (0: run until signalled)")
+    p.add_argument("--rt-priority", type=int, default=0,
+                   help="run the 500 Hz cycle thread as SCHED_FIFO with this priority (Linux, root; 0: off)")
     p.add_argument("--log-level", default="WARNING")
     a = p.parse_args(argv)
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -816,7 +828,7 @@ def main(argv: list[str] | None = None) -> int:
     with SimWorld(SimWorldConfig()) as world:
         ctrl = Ur10Controller(cfg, world=world)
         try:
-            ctrl.start(realtime=True)
+            ctrl.start(realtime=True, rt_priority=a.rt_priority)
         except OSError as e:
             print(f"pdlor sim ur10: cannot bind: {e}", file=sys.stderr)
             return 1
