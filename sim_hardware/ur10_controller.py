@@ -188,6 +188,11 @@ class Ur10Controller:
         self._q_min = np.asarray(self.kin.q_min_rad, dtype=np.float64)
         self._q_max = np.asarray(self.kin.q_max_rad, dtype=np.float64)
         self._dq_max = np.asarray(self.kin.dq_max_rad_s, dtype=np.float64)
+        try:  # elbow_position: origin of the forearm link (the elbow joint)
+            self.kin.frame_id("forearm_link")
+            self._elbow_frame = "forearm_link"
+        except ConfigError:
+            self._elbow_frame = ""
 
         # registers and inputs (written by RTDE clients under _io_lock)
         self._io_lock = threading.Lock()
@@ -406,7 +411,7 @@ class Ur10Controller:
         zero3 = (0.0, 0.0, 0.0)
         R_tool = self.T_base_tool0[:3, :3]
         acc = tuple(R_tool.T @ self.gravity_b)
-        elbow = tuple(self.kin.fk(q, "forearm_link")[:3, 3]) if "forearm_link" in self.kin._ids else zero3
+        elbow = tuple(self.kin.fk(q, self._elbow_frame)[:3, 3]) if self._elbow_frame else zero3
         tcp_force = tuple(self.tcp_force_b)
         payload = (self.payload_kg, tuple(self.payload_cog_m))
         with self._io_lock:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import struct
 
 import pytest
+
 from pdlor.drivers import rtde_codec as rc
 from pdlor.errors import ProtocolError
 
