@@ -365,6 +365,7 @@ def test_io_interface_alongside_control(sim) -> None:  # noqa: ANN001
 
 def test_upper_range_registers(sim) -> None:  # noqa: ANN001
     world, ctrl, agent = sim
+    agent.call("c", "stopScript")  # else the new client waits for the old script to hear cmd 255 on reg 24
     agent.call("c", "disconnect")
     upper = Agent()
     try:
