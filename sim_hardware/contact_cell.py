@@ -83,10 +83,18 @@ class ToolSpec:
 class ContactCellConfig:
     """Physics and drive parameters of the contact cell (SI; scaled to mm internally)."""
 
-    time_step_s: float = 0.0005
-    """Physics time step. perf_probe 4b: <= 0.5 ms (or 1 ms with 200 solver iterations)."""
-    solver_iterations: int = 50
-    """PyBullet numSolverIterations."""
+    time_step_s: float = 0.001
+    """Physics time step. perf_probe 4b: <= 0.5 ms with 50 iterations, or 1 ms with >= 200 solver
+    iterations (the default, with 400; re-validated by ``bench/validate_contact.py``)."""
+    solver_iterations: int = 400
+    """PyBullet numSolverIterations, an upper bound with ``solver_residual_threshold_m_s`` > 0
+    (converged steps stop early). At 1 ms, 200 let a 1 degree wedge creep 0.2-0.3 mm in 2 of 50
+    jams; 400 hold all 50 and cost about 30 % more in sustained contact."""
+    solver_residual_threshold_m_s: float = 1.0e-5
+    """PyBullet solverResidualThreshold as a velocity, m/s: the solver stops iterating once
+    every constraint's velocity error is below it (0.01 mm/s; 3-4x faster in sustained contact
+    than running every iteration, jam/block fidelity unchanged; 1e-4 lets a 1 degree wedge
+    creep). 0 = PyBullet's default (1e-7 cell units = 1e-10 m/s: every iteration runs)."""
     contact_processing_threshold_m: float = 0.0
     """Contact points farther apart than this are not given to the solver (PyBullet
     contactProcessingThreshold). The 0.07 mm clearance is inside Bullet's contact-breaking
@@ -122,8 +130,9 @@ class ContactCellConfig:
     carriage_inertia_kgm2: float = 4.0e-3
     """Inertia (each principal axis) of each intermediate gantry link, kg*m^2 (the arm's
     reflected wrist inertia; it does not load the sensor)."""
-    drive_position_gain: float = 0.2
-    """POSITION_CONTROL positionGain (fraction of the error closed per step)."""
+    drive_position_gain: float = 0.4
+    """POSITION_CONTROL positionGain (fraction of the error closed per physics step, so the
+    drive bandwidth is gain / time_step_s: 0.4 at 1 ms = the probe's 0.2 at 0.5 ms)."""
     drive_velocity_gain: float = 1.0
     """POSITION_CONTROL velocityGain."""
     max_flange_speed_m_s: float = 0.2
@@ -136,6 +145,9 @@ class ContactCellConfig:
             raise ConfigError(f"time_step_s must be in (0, 2 ms], got {self.time_step_s}")
         if self.solver_iterations < 1:
             raise ConfigError("solver_iterations must be >= 1")
+        if not (math.isfinite(self.solver_residual_threshold_m_s)
+                and self.solver_residual_threshold_m_s >= 0):
+            raise ConfigError("solver_residual_threshold_m_s must be >= 0")
         if self.drive_mode not in ("spring", "position"):
             raise ConfigError(f"drive_mode must be 'spring' or 'position', got {self.drive_mode!r}")
         if len(self.drive_force_limit_n) != 3 or min(self.drive_force_limit_n) <= 0:
@@ -201,17 +213,28 @@ class ContactCell:
         # sensor frame relative to the flange frame (same axes, -z offset)
         self.ft_in_flange_m = -(self.tool_geometry.flange_offset_m - self.tool_geometry.ft_offset_m)
         self._cid = pb.connect(pb.DIRECT)
-        c = self._cid
+        self._build_world(None)
+
+    def _build_world(self, tool_poses: list[np.ndarray] | None) -> None:
+        """Create every body of the cell in an empty PyBullet world (tools at ``tool_poses``, or
+        at their specs' poses), the flange 20 mm over tool 0."""
+        pb, c = self._pb, self._cid
         pb.setGravity(0, 0, -_GRAVITY_M_S2 * S, physicsClientId=c)
+        extra = {}
+        if self.cfg.solver_residual_threshold_m_s > 0:
+            extra["solverResidualThreshold"] = self.cfg.solver_residual_threshold_m_s * S
         pb.setPhysicsEngineParameter(fixedTimeStep=self.cfg.time_step_s,
                                      numSolverIterations=self.cfg.solver_iterations,
-                                     numSubSteps=0, physicsClientId=c)
+                                     numSubSteps=0, physicsClientId=c, **extra)
         self.sim_time_s = 0.0
         self._tool_ids: list[list[int]] = []
         self.T_cell_tool: list[np.ndarray] = []
         for spec in self.tools:
             self._tool_ids.append(self._make_tool(spec))
             self.T_cell_tool.append(self._tool_matrix(spec.position_cell_m, spec.yaw_rad))
+        if tool_poses is not None:
+            for i, T in enumerate(tool_poses):
+                self.set_tool_pose(i, T)
         self._make_gantry()
         self._cmd_q = np.zeros(6)
         self._cmd_target = np.zeros(6)
@@ -222,6 +245,16 @@ class ContactCell:
         T[2, 3] += 0.02
         self.reset_flange(T, frame="cell")
         self._pending_teleport = True
+
+    def restore_initial_state(self) -> None:
+        """Rebuild the world as constructed (``resetSimulation`` + the same bodies, about 10 ms),
+        keeping the current tool poses. Call it before seating the flange for a new episode so
+        that an episode does not depend on the ones before it: Bullet's persistent contact
+        manifolds and warm-starting impulses survive a teleport and ``restoreState``."""
+        poses = [T.copy() for T in self.T_cell_tool]
+        self._pb.resetSimulation(physicsClientId=self._cid)
+        self._pose_cache = None
+        self._build_world(poses)
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -319,6 +352,12 @@ class ContactCell:
         m_z = 4 * cfg.carriage_mass_kg + cfg.payload_mass_kg
         self._ff = np.array([0.0, 0.0, -m_z * _GRAVITY_M_S2 * S, 0.0, 0.0, 0.0])
         self._prev_cmd_q = np.zeros(6)
+        dt = cfg.time_step_s
+        self._dmax = np.array([cfg.max_flange_speed_m_s * S * dt] * 3 + [cfg.max_flange_rate_rad_s * dt] * 3)
+        self._pose_cache: tuple[list[float], np.ndarray, np.ndarray] | None = None
+        self._weight_n = -cfg.payload_mass_kg * _GRAVITY_M_S2
+        self._weight_com_ft_m = tuple(float(v) for v in np.asarray(cfg.payload_com_flange_m)
+                                      - np.array([0.0, 0.0, self.ft_in_flange_m]))
         self._kp = [cfg.drive_position_gain] * 6
         self._kd = [cfg.drive_velocity_gain] * 6
         self._joints = list(range(6))
@@ -364,6 +403,7 @@ class ContactCell:
         pb, c = self._pb, self._cid
         for j in range(6):
             pb.resetJointState(self._gantry, j, float(q[j]), 0.0, physicsClientId=c)
+        self._pose_cache = None
         self._cmd_q[:] = q
         self._cmd_target[:] = q
         self._prev_cmd_q[:] = q
@@ -392,33 +432,35 @@ class ContactCell:
         Returns the F/T wrench (6,) after the last step: ft_sensor frame, N and N*m."""
         pb, c, gid = self._pb, self._cid, self._gantry
         dt = self.cfg.time_step_s
-        dmax = np.array([self.cfg.max_flange_speed_m_s * S * dt] * 3
-                        + [self.cfg.max_flange_rate_rad_s * dt] * 3)
         joints = self._joints
         # the new target is approached linearly over the n steps (the commanded pose of a
         # real servo is interpolated between control updates, not stepped), rate limited
-        inc = np.clip((self._cmd_target - self._cmd_q) / n_steps, -dmax, dmax)
+        inc = np.clip((self._cmd_target - self._cmd_q) / n_steps, -self._dmax, self._dmax)
         qd_ff = inc / dt
+        spring = self._spring
+        k, d, ff, fmax = self._k, self._d, self._ff, self._fmax
+        cmd = self._cmd_q
+        abs_inc = np.abs(inc)
+        self._pose_cache = None
         for _ in range(n_steps):
-            remaining = self._cmd_target - self._cmd_q
-            moving = bool(np.any(np.abs(remaining) > 1e-12))
+            remaining = self._cmd_target - cmd
+            abs_rem = np.abs(remaining)
+            moving = bool(abs_rem.max() > 1e-12)
             if moving:
-                self._prev_cmd_q[:] = self._cmd_q
-                step = np.where(np.abs(remaining) < np.abs(inc), remaining, inc)
-                self._cmd_q += step
-            if self._spring:
+                self._prev_cmd_q[:] = cmd
+                cmd += np.where(abs_rem < abs_inc, remaining, inc)
+            if spring:
                 sts = pb.getJointStates(gid, joints, physicsClientId=c)
-                q = np.fromiter((s_[0] for s_ in sts), float, 6)
-                qd = np.fromiter((s_[1] for s_ in sts), float, 6)
-                qd_cmd = qd_ff if moving else 0.0
-                tau = self._k * (self._cmd_q - q) + self._d * (qd_cmd - qd) + self._ff
-                np.clip(tau, -self._fmax, self._fmax, out=tau)
+                q = np.array([s_[0] for s_ in sts])
+                qd = np.array([s_[1] for s_ in sts])
+                tau = k * (cmd - q) + d * ((qd_ff if moving else 0.0) - qd) + ff
+                np.clip(tau, -fmax, fmax, out=tau)
                 pb.setJointMotorControlArray(gid, joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
                                              physicsClientId=c)
             elif moving:
-                self._apply_motor(self._cmd_q)
+                self._apply_motor(cmd)
             pb.stepSimulation(physicsClientId=c)
-            self.sim_time_s += dt
+        self.sim_time_s += n_steps * dt
         self._last_wrench_ft = self._read_wrench()
         return self._last_wrench_ft.copy()
 
@@ -451,9 +493,12 @@ class ContactCell:
         r = pb.getJointState(self._gantry, self._payload_link, physicsClientId=self._cid)[2]
         # reaction on the child (payload) link, sensor-joint axes, torque about the payload's
         # centre of mass; the tool side exerts the opposite on the sensor; tau_o = tau_c + c x f
-        f = np.array([-r[0] / _F, -r[1] / _F, -r[2] / _F])
-        tau = np.array([-r[3] / _T, -r[4] / _T, -r[5] / _T]) + np.cross(self._com_link_m, f)
-        return np.concatenate([f, tau])
+        fx, fy, fz = -r[0] / _F, -r[1] / _F, -r[2] / _F
+        cx, cy, cz = self._com_link_m
+        return np.array([fx, fy, fz,
+                         -r[3] / _T + cy * fz - cz * fy,
+                         -r[4] / _T + cz * fx - cx * fz,
+                         -r[5] / _T + cx * fy - cy * fx])
 
     @property
     def wrench_ft(self) -> np.ndarray:
@@ -462,27 +507,34 @@ class ContactCell:
 
     def payload_weight_ft(self) -> np.ndarray:
         """Expected reading with no contact at rest: the payload's weight in the sensor frame."""
-        R = self.flange_pose_cell()[:3, :3]
-        m = self.cfg.payload_mass_kg
-        f = m * (R.T @ np.array([0.0, 0.0, -_GRAVITY_M_S2]))
-        com = np.asarray(self.cfg.payload_com_flange_m) - np.array([0.0, 0.0, self.ft_in_flange_m])
-        return np.concatenate([f, np.cross(com, f)])
+        return self._pose()[1].copy()
 
     def joint_positions(self) -> np.ndarray:
         """Gantry joint positions: x, y, z (m, in the gantry frame) and the xyz angles (rad)."""
-        sts = self._pb.getJointStates(self._gantry, self._joints, physicsClientId=self._cid)
-        q = np.array([s[0] for s in sts])
+        q = np.array(self._pose()[0])
         q[:3] /= S
         return q
 
+    def _pose(self) -> tuple[list[float], np.ndarray, np.ndarray]:
+        """(joint positions in cell units, payload weight in the sensor frame (6,), T_cell_flange),
+        computed once per physics advance (cached until the next step or teleport)."""
+        if self._pose_cache is None:
+            sts = self._pb.getJointStates(self._gantry, self._joints, physicsClientId=self._cid)
+            q = [s[0] for s in sts]
+            T = np.eye(4)
+            R = _R_CELL_G @ _rot_xyz(q[3], q[4], q[5])
+            T[:3, :3] = R
+            T[:3, 3] = _R_CELL_G @ np.array(q[:3]) / S
+            f = self._weight_n * R[2]  # R^T @ (0, 0, -m g) = -m g * (third row of R)
+            cx, cy, cz = self._weight_com_ft_m
+            w = np.array([f[0], f[1], f[2], cy * f[2] - cz * f[1], cz * f[0] - cx * f[2],
+                          cx * f[1] - cy * f[0]])
+            self._pose_cache = (q, w, T)
+        return self._pose_cache
+
     def flange_pose_cell(self) -> np.ndarray:
         """Actual end-flange pose in the cell frame (4x4, m)."""
-        sts = self._pb.getJointStates(self._gantry, self._joints, physicsClientId=self._cid)
-        q = [s[0] for s in sts]
-        T = np.eye(4)
-        T[:3, :3] = _R_CELL_G @ _rot_xyz(q[3], q[4], q[5])
-        T[:3, 3] = _R_CELL_G @ np.array(q[:3]) / S
-        return T
+        return self._pose()[2].copy()
 
     def flange_pose_b(self) -> np.ndarray:
         """Actual end-flange pose ``T_base_flange`` (4x4, m)."""

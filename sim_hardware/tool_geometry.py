@@ -40,8 +40,12 @@ class PegHoleGeometry:
     """Blind-hole depth below the tool face (Table 2: 18.60 mm)."""
     chamfer_m: float = 0.0
     """45 degree entry chamfer width (radial = axial); 0 = sharp edge (the paper's case)."""
-    polygon_sides: int = 32
-    """Number of wall boxes: the hole is an inscribed regular polygon (inradius = hole radius)."""
+    polygon_sides: int = 16
+    """Number of wall boxes: the hole is a regular polygon of inradius = hole radius. A round peg
+    only ever touches the faces, so the lateral clearance is (R - r) / cos(alpha) for a
+    direction alpha off the nearest face normal: 0.070-0.0714 mm with 16 sides (32: 0.070-0.0703).
+    16 sides halve the cylinder-box pairs and the contact points of 32 (about 4x faster with
+    three pegs in contact); bench/validate_contact.py checks the jam/block fidelity."""
     wall_outer_radius_m: float = 0.013
     """Outer radius of each hole's ring of wall boxes (the tool face around the hole)."""
     end_flange_radius_m: float = 0.042

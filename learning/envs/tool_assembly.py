@@ -5,7 +5,7 @@ localisation, pegs ``handoff_height_m`` above the tool's holes, with that locali
 (uniform in a ball of ``handoff_position_error_m`` and a random axis rotation up to
 ``handoff_orientation_error_rad``). Each policy step (``policy_dt_s`` = 20 ms of simulated time)
 the agent picks the 6-D admittance stiffness; the admittance controller runs at ``control_dt_s``
-(2 ms) and the contact cell at its physics rate (0.5 ms by default).
+(2 ms) and the contact cell at its physics rate (1 ms, 200 solver iterations by default).
 
 Insertion drive (part of the task definition): the admittance reference pose starts at the
 hand-off pose and moves along the flange's z axis at ``insertion_speed_m_s`` until it lies
@@ -45,7 +45,7 @@ from gymnasium import spaces
 
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
-from pdlor.errors import ConfigError
+from pdlor.errors import ConfigError, LimitViolation
 from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
 
 Task = Literal["single-tool", "multi-tool"]
@@ -99,10 +99,14 @@ class ToolAssemblyConfig:
     """Rotation normalisation of observation and goals."""
     one_peg: bool = False
     """Use a single central peg (tests, fast path) instead of the three-peg flange."""
-    time_step_s: float = 0.0005
+    time_step_s: float = 0.001
     """Contact-cell physics step (perf_probe 4b: <= 0.5 ms, or 1 ms with 200 iterations)."""
-    solver_iterations: int = 50
-    """Contact-cell solver iterations."""
+    solver_iterations: int = 400
+    """Contact-cell solver iterations (upper bound with a residual threshold)."""
+    solver_residual_threshold_m_s: float = 1.0e-5
+    """Contact-cell solver early stop (velocity error), m/s; 0 = PyBullet default."""
+    hole_polygon_sides: int = 16
+    """Wall boxes per hole (inscribed regular polygon, inradius = hole radius)."""
     admittance: AdmittanceConfig = field(default_factory=AdmittanceConfig)
     """The variable admittance controller (K range, virtual mass, damping)."""
 
@@ -148,13 +152,16 @@ class InProcessBackend:
     def __init__(self, cfg: ToolAssemblyConfig) -> None:
         from pdlor.kinematics import ToolGeometry
         from pdlor.sim_hardware.contact_cell import ContactCell, ContactCellConfig, ToolSpec
+        from pdlor.sim_hardware.tool_geometry import PegHoleGeometry
 
         self.cfg = cfg
         tg = ToolGeometry(peg_positions_m=((0.0, 0.0),)) if cfg.one_peg else ToolGeometry()
         n_tools = cfg.n_tools if cfg.task == "multi-tool" else 1
-        tools = [ToolSpec((i * cfg.rack_spacing_m, 0.0, 0.0)) for i in range(n_tools)]
+        geom = PegHoleGeometry(polygon_sides=cfg.hole_polygon_sides)
+        tools = [ToolSpec((i * cfg.rack_spacing_m, 0.0, 0.0), geometry=geom) for i in range(n_tools)]
         self.cell = ContactCell(tools=tools, tool_geometry=tg, config=ContactCellConfig(
-            time_step_s=cfg.time_step_s, solver_iterations=cfg.solver_iterations))
+            time_step_s=cfg.time_step_s, solver_iterations=cfg.solver_iterations,
+            solver_residual_threshold_m_s=cfg.solver_residual_threshold_m_s))
         self.nominal_tool = [T.copy() for T in self.cell.T_cell_tool]
         self.ctrl = AdmittanceController(cfg.admittance)
         c = self.cell
@@ -174,6 +181,7 @@ class InProcessBackend:
 
     def reset_episode(self, rng: np.random.Generator) -> None:
         cfg, c = self.cfg, self.cell
+        c.restore_initial_state()  # an episode must not depend on the ones before it
         if cfg.task == "multi-tool":
             self.tool_index = int(rng.integers(len(self.nominal_tool)))
             T = self.nominal_tool[self.tool_index].copy()
@@ -233,8 +241,20 @@ class InProcessBackend:
 
     def set_reference_offset(self, offset_b_m: np.ndarray) -> None:
         """Shift the admittance reference laterally (scripted search policies only), m."""
-        self.reference_offset_b[:] = np.asarray(offset_b_m, dtype=np.float64)
+        off = np.asarray(offset_b_m, dtype=np.float64)
+        if off.shape != (3,) or not np.all(np.isfinite(off)):
+            raise LimitViolation(f"reference offset must be 3 finite values (m), got {offset_b_m!r}")
+        self.reference_offset_b[:] = off
         self.ctrl.set_reference(self._reference())
+
+    def robot_state(self) -> dict[str, np.ndarray]:
+        """What the robot itself knows (forward kinematics and its own controller), for scripted
+        policies: the actual flange pose ``T_flange`` and the admittance reference
+        ``T_reference`` (4x4, base/cell frame, m) and the peg tip centres ``peg_tips`` (n, 3, m)
+        from the flange pose and the known peg layout. Nothing about the hole's true pose."""
+        c = self.cell
+        return {"T_flange": c.flange_pose_cell(), "T_reference": self.ctrl.reference,
+                "peg_tips": c.peg_tips_cell()}
 
     def run_policy_step(self, action: np.ndarray) -> dict[str, Any]:
         cfg, c, ctrl, wp = self.cfg, self.cell, self.ctrl, self.wp
@@ -377,9 +397,15 @@ class ToolAssemblyEnv(gym.Env):
         return self.reward_fn(achieved_goal, desired_goal, info)
 
     def set_reference_offset(self, offset_b_m: np.ndarray) -> None:
-        """Scripted policies only (not part of the action space): lateral shift of the admittance
-        reference in the cell/base axes, m."""
+        """Scripted policies only (NOT part of the action space; a learned policy only sets the
+        stiffness): shift of the admittance reference path in the cell/base axes, (3,) m. It
+        stays in force until the next call or reset. Non-finite input raises LimitViolation."""
         self.backend.set_reference_offset(offset_b_m)
+
+    def robot_state(self) -> dict[str, np.ndarray]:
+        """Scripted policies only: the robot's own flange pose, admittance reference and peg tip
+        positions (no hole pose); see :meth:`InProcessBackend.robot_state`."""
+        return self.backend.robot_state()
 
     def close(self) -> None:
         self.backend.close()

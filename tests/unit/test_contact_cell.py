@@ -56,11 +56,16 @@ def test_hole_wall_is_closed_all_round(cell):
     T = cell.goal_flange_pose_cell(0)
     T[2, 3] += 0.05
     cell.reset_flange(T, "cell")
+    n = cell.geometry.polygon_sides
+    R_mm = cell.geometry.hole_diameter_m / 2 * 1e3
     for az in np.linspace(0, 2 * np.pi, 64, endpoint=False):
         hit = pb.rayTest([0, 0, -5.0], [20 * np.cos(az), 20 * np.sin(az), -5.0],
                          physicsClientId=cell._cid)[0]
         r_mm = math.hypot(hit[3][0], hit[3][1])
-        assert hit[0] >= 0 and 6.49 < r_mm < 6.54, (az, r_mm)
+        # the wall is the regular polygon of inradius R: the ray meets the face of the nearest
+        # normal (angle alpha off it) at R / cos(alpha)
+        alpha = abs((az + math.pi / n) % (2 * math.pi / n) - math.pi / n)
+        assert hit[0] >= 0 and r_mm == pytest.approx(R_mm / math.cos(alpha), abs=0.01), (az, r_mm)
 
 
 def test_rest_reading_is_payload_weight_and_matches_contact_sum(cell):
