@@ -143,7 +143,8 @@ def load_config(path: str | Path | None) -> DaemonFile:
 class ZenohSink:
     """The loop's :class:`~pdlor.robot_loop.Sink` on Zenoh publishers."""
 
-    def __init__(self, session: Any, k: m.KeySpace) -> None:
+    def __init__(self, session: Any, k: m.KeySpace, internal_camera: bool = False) -> None:
+        """``internal_camera``: publish frames on ``internal/camera/*`` (the camera node)."""
         import zenoh
 
         rt = dict(express=True, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME)
@@ -157,9 +158,14 @@ class ZenohSink:
         self._ack = session.declare_publisher(k.cmd_ack, express=True,
                                               congestion_control=zenoh.CongestionControl.DROP)
         img = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA)
-        self._color = session.declare_publisher(k.camera_color, **img)
-        self._depth = session.declare_publisher(k.camera_depth, **img)
-        self._intr = session.declare_publisher(k.camera_intrinsics, **img)
+        if internal_camera:
+            ck = (k.internal_camera_key("color"), k.internal_camera_key("depth"), k.internal_camera_key("intrinsics"))
+        else:
+            ck = (k.camera_color, k.camera_depth, k.camera_intrinsics)
+        self._color = session.declare_publisher(ck[0], **img)
+        self._depth = session.declare_publisher(ck[1], **img)
+        self._intr = session.declare_publisher(ck[2], **img)
+        self._forward = {"color": self._color, "depth": self._depth, "intrinsics": self._intr}
         self._all = [self._arm, self._wrench, self._status, self._event, self._ack, self._color,
                      self._depth, self._intr]
         self._img_seq = 0
@@ -190,6 +196,12 @@ class ZenohSink:
     def intrinsics(self, K: Any, stamp_s: float) -> None:
         self._intr.put(m.CameraIntrinsicsMsg(K.width, K.height, K.fx, K.fy, K.cx, K.cy,
                                              tuple(K.coeffs), "camera_color_optical", stamp_s).encode())
+
+    def forward(self, leaf: str, payload: Any) -> None:
+        """Re-publish a camera node payload (ZBytes, unchanged) on ``camera/<leaf>``."""
+        pub = self._forward.get(leaf)
+        if pub is not None:
+            pub.put(payload)
 
     def undeclare(self) -> None:
         for p in self._all:
@@ -227,8 +239,11 @@ class LoopStats:
 class Daemon:
     """The daemon process: hardware, loop, Zenoh session. :meth:`run` blocks until stopped."""
 
-    def __init__(self, cfg: DaemonConfig, pipeline_cfg: PipelineConfig | None = None, sim_cfg: Any = None) -> None:
+    def __init__(self, cfg: DaemonConfig, pipeline_cfg: PipelineConfig | None = None, sim_cfg: Any = None,
+                 config_path: str | Path | None = None) -> None:
         self.cfg = cfg
+        self._config_path = config_path
+        self._camera_node: Any = None
         self.keys = m.keys(cfg.robot_id)
         self.lockstep = cfg.clock == "lockstep"
         self._stop = threading.Event()
@@ -264,6 +279,7 @@ class Daemon:
             self._decls.append(s.declare_subscriber(k.commands_wildcard, self._on_command))
             self._decls.append(s.declare_queryable(k.info, self._on_info))
             self._decls.append(s.declare_queryable(k.step, self._on_step))
+            self._decls.append(s.declare_subscriber(k.internal_camera, self._on_camera_node))
             self._decls.append(s.liveliness().declare_token(k.alive))
         except BaseException:
             self.close()
@@ -324,6 +340,19 @@ class Daemon:
         if not loop.submit(suffix, msg):
             log.warning("command queue full; dropped %s", expect.name)
 
+    def _on_camera_node(self, sample: Any) -> None:
+        """Forward a frame from the camera node unchanged (no copy; clients validate it)."""
+        sink = self._sink
+        if sink is None:
+            return
+        leaf = str(sample.key_expr).rsplit("/", 1)[-1]
+        try:
+            sink.forward(leaf, sample.payload)
+            if leaf == "depth":
+                self._frames_published += 1
+        except Exception as e:  # noqa: BLE001
+            log.debug("camera forward: %s", e)
+
     def info(self) -> dict[str, Any]:
         import zenoh
 
@@ -343,7 +372,9 @@ class Daemon:
             "rate_hz": c.rate_hz,
             "camera": {"enabled": c.camera and hw is not None and hw.devices.camera is not None,
                        "rate_hz": c.camera_rate_hz, "lockstep": c.lockstep_camera,
-                       "frames_published": self._frames_published},
+                       "frames_published": self._frames_published,
+                       "renderer": ("process" if self._camera_node is not None else
+                                    "thread" if self._camera_thread is not None else "in loop")},
             "listen": list(c.listen),
             "connect": list(c.connect),
             "uptime_s": time.time() - self._started_wall,
@@ -398,8 +429,12 @@ class Daemon:
         hw = self._hw
         assert hw is not None
         if self.cfg.camera and hw.devices.camera is not None:
-            self._camera_thread = threading.Thread(target=self._camera_worker, name="pdlor-camera", daemon=True)
-            self._camera_thread.start()
+            if hw.kind == "sim":
+                self._start_camera_node()
+            else:
+                self._camera_thread = threading.Thread(target=self._camera_worker, name="pdlor-camera",
+                                                       daemon=True)
+                self._camera_thread.start()
         period = 1.0 / self.cfg.rate_hz
         spin = self.cfg.spin_s
         clock = time.perf_counter
@@ -425,6 +460,40 @@ class Daemon:
                 pass
         if self._camera_thread is not None:
             self._camera_thread.join(timeout=2.0)
+        self._stop_camera_node()
+
+    def _start_camera_node(self) -> None:
+        """Realtime simulation: render in a separate process (see :mod:`pdlor.camera_node`);
+        the CPU renderer would stall this loop for tens of milliseconds per frame."""
+        import subprocess
+
+        eps = list(self.cfg.listen) or list(self.cfg.connect)
+        cmd = [sys.executable, "-m", "pdlor.camera_node", "--robot-id", self.cfg.robot_id,
+               "--rate-hz", str(self.cfg.camera_rate_hz), "--intrinsics-period-s", str(self.cfg.intrinsics_period_s)]
+        for ep in eps:
+            cmd += ["--connect", ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")]
+        if self._config_path is not None:
+            cmd += ["--config", str(self._config_path)]
+        try:
+            self._camera_node = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
+            log.info("camera node started (pid %d)", self._camera_node.pid)
+        except OSError as e:
+            log.warning("camera node not started: %s", e)
+
+    def _stop_camera_node(self) -> None:
+        node = getattr(self, "_camera_node", None)
+        if node is None:
+            return
+        import subprocess
+
+        if node.poll() is None:
+            node.terminate()
+            try:
+                node.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                node.kill()
+                node.wait()
+        self._camera_node = None
 
     def _camera_worker(self) -> None:
         assert self._hw is not None and self._sink is not None
@@ -581,7 +650,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"pdlor daemon: config error: {e}", file=sys.stderr)
         return 2
-    d = Daemon(fc.daemon, fc.pipeline, fc.sim)
+    d = Daemon(fc.daemon, fc.pipeline, fc.sim, args.config)
     signal.signal(signal.SIGTERM, d.request_stop)
     signal.signal(signal.SIGINT, d.request_stop)
     try:

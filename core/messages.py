@@ -181,6 +181,9 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("camera_color", "camera/color", "pub", "daemon->client", "30 Hz (SHM between local processes)", "IMAGE kind=color, uint8 HxWx3 RGB"),
     KeySpec("camera_depth", "camera/depth", "pub", "daemon->client", "30 Hz, same seq as colour", "IMAGE kind=depth, float32 HxW metres (0 = hole)"),
     KeySpec("camera_intrinsics", "camera/intrinsics", "pub", "daemon->client", "1 Hz and with the first frame", "CAMERA_INTRINSICS"),
+    KeySpec("internal_camera", "internal/camera/*", "pub", "camera node->daemon", "30 Hz (realtime simulation)",
+            "IMAGE / CAMERA_INTRINSICS from the renderer process (color, depth, intrinsics); the daemon "
+            "forwards them unchanged to camera/*"),
     KeySpec("cmd_servo_joint", "cmd/servo_joint", "pub", "client->daemon", "up to every tick", "SERVO_JOINT"),
     KeySpec("cmd_move_joint", "cmd/move_joint", "pub", "client->daemon", "on demand", "MOVE_JOINT"),
     KeySpec("cmd_move_pose", "cmd/move_pose", "pub", "client->daemon", "on demand", "MOVE_POSE"),
@@ -239,6 +242,7 @@ class KeySpace:
     camera_color: str = field(init=False, default="")
     camera_depth: str = field(init=False, default="")
     camera_intrinsics: str = field(init=False, default="")
+    internal_camera: str = field(init=False, default="")
     cmd_servo_joint: str = field(init=False, default="")
     cmd_move_joint: str = field(init=False, default="")
     cmd_move_pose: str = field(init=False, default="")
@@ -249,6 +253,12 @@ class KeySpace:
     cmd_controller: str = field(init=False, default="")
     cmd_reset_protective_stop: str = field(init=False, default="")
     cmd_emergency_stop: str = field(init=False, default="")
+
+    def internal_camera_key(self, leaf: str) -> str:
+        """``pdlor/<robot>/internal/camera/<leaf>``, leaf = color | depth | intrinsics."""
+        if leaf not in ("color", "depth", "intrinsics"):
+            raise ValueError(f"unknown camera leaf {leaf!r}")
+        return f"{self.prefix}/internal/camera/{leaf}"
 
     @property
     def commands_wildcard(self) -> str:
