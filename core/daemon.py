@@ -254,6 +254,8 @@ class Daemon:
         self._sink: ZenohSink | None = None
         self.loop: ControlLoop | None = None
         self.stats = LoopStats(cfg.stats_window)
+        self.cmd_latency = LoopStats(4096)
+        """Command arrival latency (client stamp -> daemon callback), same-host clients only."""
         self._pipeline_cfg = pipeline_cfg
         self._sim_cfg = sim_cfg
         self._world_lock = threading.RLock()
@@ -337,6 +339,9 @@ class Daemon:
         except Exception as e:  # noqa: BLE001 - whatever the bytes are, the daemon stays up
             loop.count_malformed(suffix, f"undecodable: {type(e).__name__}: {e}")
             return
+        lat = time.monotonic() - msg.stamp_s  # same-host clients stamp with CLOCK_MONOTONIC
+        if 0.0 <= lat < 1.0:
+            self.cmd_latency.add(lat, 0.0)
         if not loop.submit(suffix, msg):
             log.warning("command queue full; dropped %s", expect.name)
 
@@ -399,6 +404,10 @@ class Daemon:
                              "workspace_max_b_m": list(sc.workspace_max_b_m)}
             out["sim_time_s"] = hw.clock.now_s() if hw is not None else None
         out["loop"] = self.stats.summary()
+        lat = self.cmd_latency.summary()
+        out["command_latency"] = {"samples": lat["samples"]} if lat["samples"] == 0 else {
+            "samples": lat["samples"], "p50_us": lat["period_p50_us"], "p99_us": lat["period_p99_us"],
+            "max_us": lat["period_max_us"], "note": "client stamp (CLOCK_MONOTONIC) to daemon callback; same host"}
         return out
 
     def _on_info(self, query: Any) -> None:

@@ -1,0 +1,71 @@
+"""Control-loop period of ``pdlor daemon`` at 500 Hz (realtime, simulated hardware) with the
+controller running: a client puts the daemon in ADMITTANCE mode and streams stiffness actions
+and pose offsets at 50 Hz (IK + ruckig every tick), camera off unless ``--camera``.
+
+Prints the tick period (start to start) p50/p99/max, the loop's work per tick p50/p99, and
+missed deadlines (a tick that ended after the next deadline) per minute, from the daemon's own
+statistics (info reply).
+
+    .venv/bin/python bench/bench_loop.py               # 15 s
+    .venv/bin/python bench/bench_loop.py --duration-s 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+from _daemon import Daemon
+
+from pdlor.client import RobotClient
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--duration-s", type=float, default=15.0)
+    p.add_argument("--rate-hz", type=float, default=500.0)
+    p.add_argument("--camera", action="store_true", help="render camera frames (camera node process)")
+    p.add_argument("--mode", choices=["admittance", "position"], default="admittance")
+    a = p.parse_args()
+    n = int(a.duration_s * a.rate_hz * 1.2) + 1000
+    cfg = f"[daemon]\nstats_window = {n}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
+    args = ["--hardware", "sim", "--clock", "realtime", "--rate-hz", str(a.rate_hz)]
+    if not a.camera:
+        args.append("--no-camera")
+    with Daemon(*args, config_text=cfg) as d, RobotClient.connect(d.robot_id, [d.endpoint]) as c:
+        c.wait_state()
+        if a.mode == "admittance":
+            c.select_controller("admittance")
+        time.sleep(0.5)
+        base = c.info()
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < a.duration_s:
+            t = time.monotonic() - t0
+            if a.mode == "admittance":
+                c.set_stiffness(np.full(6, 0.5))
+                c.set_pose_offset([0.01 * math.sin(2 * math.pi * 0.5 * t), 0, 0, 0, 0, 0])
+            else:
+                st = c.state()
+                c.servo_joint(st.q_rad + np.array([0.001 * math.sin(t), 0, 0, 0, 0, 0]))
+            k += 1
+            time.sleep(0.02)
+        info = c.info()
+    L = info["loop"]
+    ticks = info["counters"]["ticks"] - base["counters"]["ticks"]
+    missed = info["counters"]["missed_deadlines"] - base["counters"]["missed_deadlines"]
+    minutes = a.duration_s / 60.0
+    print(f"pdlor daemon control loop, {a.rate_hz:g} Hz, sim hardware, {a.mode} controller "
+          f"(client commands at 50 Hz), camera {'on (node process)' if a.camera else 'off'}, {a.duration_s:g} s")
+    print(f"  ticks {ticks} ({ticks / a.duration_s:.1f}/s), samples in stats {L['samples']}")
+    print(f"  period p50 {L['period_p50_us']:.0f} us  p99 {L['period_p99_us']:.0f} us  max {L['period_max_us']:.0f} us")
+    print(f"  work   p50 {L['work_p50_us']:.0f} us  p99 {L['work_p99_us']:.0f} us  (budget {1e6 / a.rate_hz:.0f} us)")
+    print(f"  missed deadlines {missed} = {missed / minutes:.0f} per minute")
+    print(f"  safety: {info['safety']['latched'] and info['safety']['reason'] or 'ok'}; "
+          f"rejected commands {info['counters']['commands_rejected']}")
+
+
+if __name__ == "__main__":
+    main()
