@@ -483,6 +483,36 @@ class RobotClient:
     def emergency_stop(self, reason: str = "", wait: bool = False) -> m.CommandAck | None:
         return self.command(m.EmergencyStop(reason), wait=wait)
 
+    # ------------------------------------------------------------------ simulation
+    def reset_world(self, q_rad: Sequence[float] | np.ndarray | None = None,
+                    pose_b: Pose | Sequence[float] | np.ndarray | None = None,
+                    timeout_s: float = 10.0) -> m.StepReply:
+        """Simulated hardware only: world back to its initial state with the arm at home,
+        at ``q_rad``, or with tool0 at ``pose_b`` (T_base_tool0); latched stops are cleared
+        when their cause is gone. Returns the state after the reset (works in both clock
+        modes)."""
+        self._require_open()
+        if q_rad is not None and pose_b is not None:
+            raise LimitViolation("give q_rad or pose_b, not both")
+        if q_rad is not None:
+            req = m.ResetRequest(1, np.asarray(q_rad, dtype=np.float64))
+        elif pose_b is not None:
+            req = m.ResetRequest(2, pose_b=_pose7(pose_b))
+        else:
+            req = m.ResetRequest(0)
+        import zenoh
+
+        for r in self._session.get(self.keys.reset, payload=req.encode(), timeout=timeout_s,
+                                   consolidation=zenoh.ConsolidationMode.NONE):
+            if r.ok is None:
+                continue
+            msg = m.decode(r.ok.payload.to_bytes(), (m.MsgType.STEP_REPLY, m.MsgType.ERROR_REPLY))
+            if isinstance(msg, m.ErrorReply):
+                raise _ERROR_TYPES.get(msg.code, PdlorError)(f"reset: {msg.reason}")
+            assert isinstance(msg, m.StepReply)
+            return msg
+        raise DeviceTimeoutError(f"reset: no reply from {self.robot_id!r}")
+
     # ------------------------------------------------------------------ lockstep
     def step(self, n_ticks: int = 1, command: m.Message | None = None, render: bool = False,
              timeout_s: float | None = None) -> m.StepReply:

@@ -281,6 +281,7 @@ class Daemon:
             self._decls.append(s.declare_subscriber(k.commands_wildcard, self._on_command))
             self._decls.append(s.declare_queryable(k.info, self._on_info))
             self._decls.append(s.declare_queryable(k.step, self._on_step))
+            self._decls.append(s.declare_queryable(k.reset, self._on_reset))
             self._decls.append(s.declare_subscriber(k.internal_camera, self._on_camera_node))
             self._decls.append(s.liveliness().declare_token(k.alive))
         except BaseException:
@@ -424,6 +425,48 @@ class Daemon:
             return
         self._steps.put(query)
 
+    def _on_reset(self, query: Any) -> None:
+        if self.lockstep:
+            self._steps.put(query)  # served in order with the steps, on the main thread
+            return
+        try:
+            with self._world_lock:
+                reply = self._serve_reset(query)
+        except Exception as e:  # noqa: BLE001
+            reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
+        query.reply(self.keys.reset, reply)
+
+    def _serve_reset(self, query: Any) -> bytes:
+        loop = self.loop
+        hw = self._hw
+        assert loop is not None and hw is not None
+        payload = query.payload
+        try:
+            req = m.decode(payload.to_bytes() if payload is not None else b"", m.MsgType.RESET_REQUEST)
+        except ProtocolError as e:
+            loop.count_malformed("reset", str(e))
+            return m.ErrorReply(m.ErrorCode.MALFORMED, str(e)).encode()
+        assert isinstance(req, m.ResetRequest)
+        if hw.world is None:
+            return m.ErrorReply(m.ErrorCode.REJECTED, "reset needs simulated hardware").encode()
+        q: np.ndarray | None = None
+        if req.mode == 1:
+            q = np.asarray(req.q_rad)
+        elif req.mode == 2:
+            from pdlor.geometry import Pose
+
+            home = np.asarray(hw.world.config.q_home_rad, dtype=np.float64)
+            res = hw.kinematics.ik(Pose(req.pose_b[:3], req.pose_b[3:]).matrix(), home, "tool0")
+            if not res.success:
+                return m.ErrorReply(m.ErrorCode.REJECTED, f"reset: pose unreachable ({res.message})").encode()
+            q = res.q_rad
+        try:
+            loop.reset_world(q)
+        except PdlorError as e:
+            return m.ErrorReply(m.ErrorCode.REJECTED, f"reset: {e}").encode()
+        self._next_render_sim_t = hw.clock.now_s()
+        return loop.step_reply().encode()
+
     # ------------------------------------------------------------------ running
     def run(self) -> int:
         if self.lockstep:
@@ -538,12 +581,13 @@ class Daemon:
             except queue.Empty:
                 continue
             try:
-                reply = self._serve_step(query)
+                is_reset = str(query.key_expr) == self.keys.reset
+                reply = self._serve_reset(query) if is_reset else self._serve_step(query)
             except Exception as e:  # noqa: BLE001
                 log.exception("step")
                 reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
             try:
-                query.reply(self.keys.step, reply)
+                query.reply(str(query.key_expr), reply)
             except Exception as e:  # noqa: BLE001 - the asking client may be gone
                 log.info("step reply: %s", e)
             del query
@@ -553,7 +597,7 @@ class Daemon:
                 q = self._steps.get_nowait()
             except queue.Empty:
                 break
-            q.reply(self.keys.step, m.ErrorReply(m.ErrorCode.INTERNAL, "daemon shutting down").encode())
+            q.reply(str(q.key_expr), m.ErrorReply(m.ErrorCode.INTERNAL, "daemon shutting down").encode())
 
     def _serve_step(self, query: Any) -> bytes:
         loop = self.loop

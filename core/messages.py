@@ -76,6 +76,7 @@ class MsgType(enum.IntEnum):
     STEP_REQUEST = 40
     STEP_REPLY = 41
     ERROR_REPLY = 42
+    RESET_REQUEST = 43
     INFO = 50
 
 
@@ -173,6 +174,7 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("alive", "alive", "liveliness", "daemon->client", "while running", "liveliness token, no payload"),
     KeySpec("info", "info", "query", "client<->daemon", "on request", "request: empty; reply: INFO (header + JSON)"),
     KeySpec("step", "step", "query", "client<->daemon", "on request (lockstep only)", "request: STEP_REQUEST; reply: STEP_REPLY or ERROR_REPLY"),
+    KeySpec("reset", "reset", "query", "client<->daemon", "on request (simulation only)", "request: RESET_REQUEST; reply: STEP_REPLY or ERROR_REPLY"),
     KeySpec("arm_state", "state/arm", "pub", "daemon->client", "every control tick (500 Hz)", "ARM_STATE, 24 + 164 = 188 B"),
     KeySpec("wrench", "state/wrench", "pub", "daemon->client", "every control tick (500 Hz)", "WRENCH, 24 + 98 = 122 B"),
     KeySpec("safety_status", "safety/status", "pub", "daemon->client", "10 Hz and on every change", "SAFETY_STATUS"),
@@ -234,6 +236,7 @@ class KeySpace:
     alive: str = field(init=False, default="")
     info: str = field(init=False, default="")
     step: str = field(init=False, default="")
+    reset: str = field(init=False, default="")
     arm_state: str = field(init=False, default="")
     wrench: str = field(init=False, default="")
     safety_status: str = field(init=False, default="")
@@ -893,6 +896,39 @@ class StepReply(Message):
         return cls(arm, wrench, safety, h.stamp_s, h.seq, h.flags)
 
 
+_RESET = struct.Struct("<B6d7d")
+
+
+@dataclass(frozen=True)
+class ResetRequest(Message):
+    """``reset`` query payload (simulated hardware only): put the world back to its initial
+    state (tools on the rack, arm at rest, stops cleared when their cause is gone) with the arm
+    at: ``mode`` 0 the configured home, 1 ``q_rad``, 2 tool0 at ``pose_b`` (T_base_tool0, IK
+    from home). Body ``<B 6d 7d`` (105 B). Reply: STEP_REPLY (the state after the reset)."""
+
+    TYPE = MsgType.RESET_REQUEST
+    mode: int = 0
+    q_rad: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    pose_b: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+    stamp_s: float = 0.0
+    seq: int = 0
+    flags: int = 0
+
+    def _body(self) -> bytes:
+        return _RESET.pack(int(self.mode), *_vec("q_rad", self.q_rad, 6), *_vec("pose_b", self.pose_b, 7))
+
+    @classmethod
+    def _from_body(cls, body: memoryview, h: Header) -> ResetRequest:
+        _exact(body, _RESET.size, "reset")
+        v = _RESET.unpack(body)
+        if v[0] not in (0, 1, 2):
+            raise ProtocolError(f"reset: unknown mode {v[0]}")
+        a = _finite("reset", np.array(v[1:]))
+        if v[0] == 2 and np.linalg.norm(a[9:13]) < 1e-6:
+            raise ProtocolError("reset: quaternion has zero norm")
+        return cls(v[0], a[:6], a[6:], h.stamp_s, h.seq, h.flags)
+
+
 _ERR = struct.Struct("<B")
 
 
@@ -963,6 +999,7 @@ _CLASSES: dict[MsgType, type[Message]] = {
     MsgType.STEP_REQUEST: StepRequest,
     MsgType.STEP_REPLY: StepReply,
     MsgType.ERROR_REPLY: ErrorReply,
+    MsgType.RESET_REQUEST: ResetRequest,
     MsgType.INFO: InfoReply,
 }
 

@@ -543,6 +543,33 @@ class ControlLoop:
             self._arm_protective_stop(self._device_fault)
             self._publish_event(m.SafetyRule.DEVICE_FAULT, self._device_fault, now_s)
 
+    def reset_world(self, q_rad: np.ndarray | None) -> None:
+        """Simulation only: world back to its initial state with the arm at ``q_rad`` (None:
+        home), pipeline restarted from there, stops cleared if their cause is gone (a stop
+        whose cause persists stays latched). Raises LifecycleError on real hardware."""
+        world = self.hw.world
+        if world is None:
+            raise LifecycleError("reset needs simulated hardware (--hardware sim)")
+        with self._qlock:
+            self._queue.clear()
+        world.reset(q_rad)
+        now = self.hw.clock.now_s()
+        self._estop = False
+        self._device_fault = ""
+        self._reset_requested = None
+        self._read_devices(now)
+        st = self._last_state
+        if st is None:
+            raise LifecycleError("reset: the arm does not answer")
+        self.pipe.safety.check(st, None, now)  # refresh the supervisor's view of the new state
+        self.pipe.reset_safety()
+        self.pipe.safety.disarm_watchdog()
+        self.pipe.reset_reference(st)
+        self._was_latched = self.pipe.safety.latched
+        if not self._was_latched:
+            self._publish_event(m.SafetyRule.NONE, "world reset", now)
+        self._publish_tick(True)
+
     # ------------------------------------------------------------------ the tick
     def _read_devices(self, now_s: float) -> None:
         """Read arm and F/T into ``_last_state`` / ``_last_wrench`` (None / NaN on failure)."""

@@ -157,3 +157,23 @@ def test_workspace_box_trips_when_the_path_leaves_it(daemon_factory) -> None:
         time.sleep(0.2)
         assert c.last_rejection is not None and "persists" in c.last_rejection.reason
         assert "workspace" in c.last_rejection.reason
+        # an episode reset puts the world back: arm at home, stop cleared, commands work
+        r = c.reset_world()
+        assert not r.safety.latched and not r.arm.protective_stop and r.arm.safety_mode == 1
+        np.testing.assert_allclose(r.arm.q_rad, c.info()["hardware_info"]["q_home_rad"], atol=1e-6)
+        r = c.step(100, m.MoveJoint(r.arm.q_rad + np.array([0.1, 0, 0, 0, 0, 0])))
+        assert not r.safety.latched and r.arm.q_rad[0] > np.asarray(c.info()["hardware_info"]["q_home_rad"])[0]
+
+
+def test_reset_world_to_a_joint_state_and_a_pose(ls_daemon) -> None:
+    with ls_daemon.client() as c:
+        home = np.asarray(c.info()["hardware_info"]["q_home_rad"])
+        q = home + np.array([0.1, -0.05, 0.05, 0.0, 0.1, 0.0])
+        r = c.reset_world(q_rad=q)
+        np.testing.assert_allclose(r.arm.q_rad, q, atol=1e-6)
+        p = r.arm.tcp_pose_b.copy()
+        p[2] += 0.02
+        r = c.reset_world(pose_b=p)
+        assert np.linalg.norm(r.arm.tcp_pose_b[:3] - p[:3]) < 1e-4
+        with pytest.raises(LimitViolation, match="unreachable"):
+            c.reset_world(pose_b=np.r_[3.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0])

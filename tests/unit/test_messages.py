@@ -37,6 +37,7 @@ def _examples() -> list[m.Message]:
         m.CommandAck(int(m.MsgType.MOVE_POSE), False, 42, "unreachable"),
         m.StepRequest(50, m.ServoJoint(np.zeros(6)), flags=m.FLAG_RENDER),
         m.StepRequest(1),
+        m.ResetRequest(2, np.zeros(6), pose),
         m.StepReply(arm, wr, safety, 12.5),
         m.ErrorReply(m.ErrorCode.WRONG_CLOCK_MODE, "realtime"),
         m.InfoReply({"robot_id": "ur10", "rates": [500, 30]}),
