@@ -246,3 +246,19 @@ def test_two_clients_share_one_daemon(rt_daemon) -> None:
         done = threading.Event()
         b.subscribe_state(lambda s: done.set())
         assert done.wait(2.0)
+
+
+@pytest.mark.slow
+def test_realtime_camera_frames_come_from_the_renderer_process(daemon_factory) -> None:
+    cfg = "[sim]\ncamera_width_px = 160\ncamera_height_px = 120\n"
+    d = daemon_factory("--hardware", "sim", "--clock", "realtime", robot_id="hil_cam", config_text=cfg)
+    with d.client() as c:
+        f1 = c.camera_frame(timeout_s=30.0)
+        f2 = c.camera_frame(timeout_s=30.0, newer_than=f1.sequence)
+        info = c.info()
+        st = c.wait_state()
+    assert info["camera"]["renderer"] == "process"
+    assert f1.color_rgb.shape == (120, 160, 3) and f1.depth_m.shape == (120, 160)
+    assert f2.sequence > f1.sequence and f2.stamp_s >= f1.stamp_s
+    assert f2.stamp_s <= st.stamp_s + 1e-9, "a frame is stamped with the arm state it shows"
+    assert np.count_nonzero(f2.depth_m) > 0.5 * f2.depth_m.size
