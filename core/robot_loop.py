@@ -317,14 +317,15 @@ class ControlLoop:
         self.started = True
 
     def shutdown(self, settle_ticks: int = 250) -> None:
-        """Stop the arm (brake for up to ``settle_ticks`` ticks in simulation), then shut every
-        device down. Idempotent; never raises."""
+        """Stop the arm (in realtime simulation: brake for up to ``settle_ticks`` ticks), then
+        shut every device down. Idempotent; never raises."""
         if self.stopped:
             return
         self.stopped = True
         try:
-            if self.started and self.hw.advance is not None:
-                self._brake(settle_ticks)
+            if self.started and self.hw.advance is not None and not self.cfg.lockstep:
+                self._brake(settle_ticks)  # realtime simulation: let the arm come to rest
+            # (in lockstep time stands still when the client stops stepping: nothing moves)
             else:
                 self._arm.stop(2.0)
         except Exception as e:  # noqa: BLE001 - shutting down regardless

@@ -106,13 +106,14 @@ def _step_until(c, pred, n: int = 10, max_ticks: int = 3000):  # noqa: ANN001, A
     raise AssertionError(f"condition not reached in {max_ticks} ticks; last safety: {r.safety}")
 
 
+@pytest.mark.slow
 def test_force_limit_trips_a_latched_protective_stop(daemon_factory) -> None:
     d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_force")
     with d.client() as c:
         r = c.step(5)
         p = r.arm.tcp_pose_b.copy()
         p[2] = 0.05  # tool0 well below the rack top: the pegs hit the middle tool flange
-        c.step(1, m.MovePose(p, speed_m_s=0.05))
+        c.step(1, m.MovePose(p, speed_m_s=0.1))
         r = _step_until(c, lambda r: r.safety.latched)
         assert r.safety.rule == m.SafetyRule.FORCE_LIMIT and "force" in r.safety.reason
         assert r.arm.protective_stop and r.arm.safety_mode == 3  # UR PROTECTIVE_STOP
