@@ -360,8 +360,6 @@ class Daemon:
             log.debug("camera forward: %s", e)
 
     def info(self) -> dict[str, Any]:
-        import zenoh
-
         c = self.cfg
         loop = self.loop
         hw = self._hw
@@ -370,7 +368,7 @@ class Daemon:
             "robot_model": ROBOT_MODEL,
             "pdlor_version": __version__,
             "schema_version": m.SCHEMA_VERSION,
-            "zenoh_version": getattr(zenoh, "__version__", "1.x"),
+            "zenoh_version": _dist_version("eclipse-zenoh"),
             "python": sys.version.split()[0],
             "pid": os.getpid(),
             "hardware": c.hardware,
@@ -628,6 +626,15 @@ class Daemon:
             if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:
                 self._render_and_publish(cam)
         return loop.step_reply().encode()
+
+
+def _dist_version(name: str) -> str:
+    try:
+        from importlib.metadata import version
+
+        return version(name)
+    except Exception:  # noqa: BLE001
+        return "unknown"
 
 
 def _json_safe(o: Any) -> Any:

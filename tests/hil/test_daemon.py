@@ -195,15 +195,17 @@ def test_watchdog_stops_the_arm_when_the_streaming_client_is_killed(rt_daemon) -
     wd = [e for e in events if e.rule == m.SafetyRule.WATCHDOG and "expired" in e.reason]
     assert wd, f"no watchdog event: {[e.reason for e in events]}"
     timeout_s = 0.1
-    t_last_cmd = wd[0].stamp_s - timeout_s  # within one tick of the last command's arrival
+    # the last expiry is the one after the kill (a stalled streamer may have tripped it before)
+    t_last_cmd = wd[-1].stamp_s - timeout_s  # within one tick of the last command's arrival
     t = np.array([s.stamp_s for s in states])
     dq = np.array([np.max(np.abs(s.dq_rad_s)) for s in states])
     moving_before = dq[(t > t_last_cmd - 0.05) & (t < t_last_cmd)]
     assert moving_before.size and moving_before.max() > 0.2, "the arm was moving when the client died"
     after = dq[t >= t_last_cmd + 0.150]
-    print(f"\nwatchdog: expired at t={wd[0].stamp_s:.3f} s; max |dq| 150 ms after the last command "
+    still = t[(t > t_last_cmd) & (dq < 1e-2)]
+    print(f"\nwatchdog: expired at t={wd[-1].stamp_s:.3f} s; max |dq| 150 ms after the last command "
           f"{after[:5].max() if after.size else float('nan'):.2e} rad/s; first still state "
-          f"{(t[(t > t_last_cmd) & (dq < 1e-2)][0] - t_last_cmd) * 1e3:.0f} ms after it")
+          f"{(still[0] - t_last_cmd) * 1e3 if still.size else float('nan'):.0f} ms after it")
     assert after.size > 0 and after[0] < 1e-2, f"joint speed {after[0]:.3f} rad/s 150 ms after the last command"
     assert not any(s.protective_stop for s in states[-5:]), "the watchdog brakes, it does not latch"
 
