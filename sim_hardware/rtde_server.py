@@ -35,6 +35,7 @@ from typing import Protocol
 
 from pdlor.drivers import rtde_codec as rc
 from pdlor.errors import ProtocolError
+from pdlor.sim_hardware.tcp_server import ThreadedTcpServer
 
 log = logging.getLogger(__name__)
 
@@ -178,15 +179,17 @@ class _Connection:
             self.send_lock.release()
 
 
-class RtdeServer:
+class RtdeServer(ThreadedTcpServer):
     """TCP RTDE server. ``start()`` binds and serves in background threads; ``stop()`` closes
     every connection and joins the threads."""
 
+    backlog = 16
+    thread_name = "rtde"
+
     def __init__(self, backend: RtdeBackend, host: str = "127.0.0.1", port: int = 30004, *,
                  max_frequency_hz: float | None = None, stale_resend_s: float = 0.1) -> None:
+        super().__init__(host, port)
         self.backend = backend
-        self.host = host
-        self.port = port
         self.max_frequency_hz = float(max_frequency_hz or (500.0 if backend.version.major > 3 else 125.0))
         self.stale_resend_s = float(stale_resend_s)
         self.stats = ServerStats()
@@ -194,49 +197,26 @@ class RtdeServer:
         self._owners: dict[str, _Connection] = {}
         self._claimed_at: dict[str, float] = {}
         self._conns: list[_Connection] = []
-        self._listener: socket.socket | None = None
-        self._accept_thread: threading.Thread | None = None
         self._resend_thread: threading.Thread | None = None
-        self._threads: list[threading.Thread] = []
         self._streaming: tuple[_Connection, ...] = ()
         self._running = False
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((self.host, self.port))
-        except OSError:
-            s.close()
-            raise
-        s.listen(16)
-        self.port = s.getsockname()[1]
-        self._listener = s
-        self._running = True
-        self._accept_thread = threading.Thread(target=self._accept_loop, name=f"rtde-accept:{self.port}", daemon=True)
-        self._accept_thread.start()
+        super().start()
         self._resend_thread = threading.Thread(target=self._resend_loop, name=f"rtde-resend:{self.port}", daemon=True)
         self._resend_thread.start()
 
     def stop(self) -> None:
         self._running = False
-        if self._listener is not None:
-            try:
-                self._listener.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            self._listener.close()
         with self._lock:
             conns = list(self._conns)
         for c in conns:
             self._close(c)
-        for t0 in (self._accept_thread, self._resend_thread):
-            if t0 is not None:
-                t0.join(2.0)
-        for t in list(self._threads):
-            t.join(2.0)
+        super().stop()
+        if self._resend_thread is not None:
+            self._resend_thread.join(2.0)
 
     @property
     def owners(self) -> dict[str, str]:
@@ -256,21 +236,13 @@ class RtdeServer:
 
     # ------------------------------------------------------------------ connections
 
-    def _accept_loop(self) -> None:
-        assert self._listener is not None
-        while self._running:
-            try:
-                sock, addr = self._listener.accept()
-            except OSError:
-                return
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn = _Connection(sock, f"{addr[0]}:{addr[1]}")
-            with self._lock:
-                self._conns.append(conn)
-                self.stats.connections += 1
-            t = threading.Thread(target=self._serve, args=(conn,), name=f"rtde-conn:{conn.peer}", daemon=True)
-            self._threads = [x for x in self._threads if x.is_alive()] + [t]
-            t.start()
+    def _serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        conn = _Connection(sock, f"{addr[0]}:{addr[1]}")
+        with self._lock:
+            self._conns.append(conn)
+            self.stats.connections += 1
+        self._serve_connection(conn)
 
     def _close(self, conn: _Connection) -> None:
         with self._lock:
@@ -291,7 +263,7 @@ class RtdeServer:
             pass
         conn.sock.close()
 
-    def _serve(self, conn: _Connection) -> None:
+    def _serve_connection(self, conn: _Connection) -> None:
         reader = rc.PackageReader()
         try:
             while self._running and not conn.closed:

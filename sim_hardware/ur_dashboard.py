@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 from typing import Protocol
+
+from pdlor.sim_hardware.tcp_server import ThreadedTcpServer
 
 log = logging.getLogger(__name__)
 
@@ -117,99 +118,37 @@ def reply_for(backend: DashboardBackend, line: str) -> tuple[str, bool]:
     return f"could not understand: '{cmd}'", False
 
 
-class DashboardServer:
+class DashboardServer(ThreadedTcpServer):
     """Line-oriented TCP server; one thread per client."""
 
+    thread_name = "dashboard"
+
     def __init__(self, backend: DashboardBackend, host: str = "127.0.0.1", port: int = 29999) -> None:
+        super().__init__(host, port)
         self.backend = backend
-        self.host = host
-        self.port = port
-        self._listener: socket.socket | None = None
-        self._running = False
-        self._threads: list[threading.Thread] = []
-        self._socks: set[socket.socket] = set()
-        self._lock = threading.Lock()
         self.commands: list[str] = []
         """Every command line received (for tests and diagnostics; bounded to the last 1000)."""
 
-    def start(self) -> None:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((self.host, self.port))
-        except OSError:
-            s.close()
-            raise
-        s.listen(8)
-        self.port = s.getsockname()[1]
-        self._listener = s
-        self._running = True
-        t = threading.Thread(target=self._accept_loop, name=f"dashboard:{self.port}", daemon=True)
-        self._threads.append(t)
-        t.start()
-
-    def stop(self) -> None:
-        self._running = False
-        if self._listener is not None:
-            try:
-                self._listener.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            self._listener.close()
-        with self._lock:
-            socks = list(self._socks)
-        for s in socks:
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            s.close()
-        for t in self._threads:
-            t.join(2.0)
-
-    def _accept_loop(self) -> None:
-        assert self._listener is not None
-        while self._running:
-            try:
-                sock, _ = self._listener.accept()
-            except OSError:
-                return
-            with self._lock:
-                self._socks.add(sock)
-            t = threading.Thread(target=self._serve, args=(sock,), name="dashboard-conn", daemon=True)
-            self._threads = [x for x in self._threads if x.is_alive()] + [t]
-            t.start()
-
-    def _serve(self, sock: socket.socket) -> None:
+    def _serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         buf = b""
-        try:
-            sock.sendall((WELCOME + "\n").encode())
-            while self._running:
-                data = sock.recv(4096)
-                if not data:
-                    break
-                buf += data
-                while b"\n" in buf:
-                    raw, buf = buf.split(b"\n", 1)
-                    line = raw.decode("utf-8", "replace").strip("\r")
-                    if not line.strip():
-                        continue
-                    self.commands.append(line)
-                    del self.commands[:-1000]
-                    try:
-                        reply, close = reply_for(self.backend, line)
-                    except Exception as e:  # noqa: BLE001 - never kill the server on one command
-                        log.exception("dashboard: %r failed", line)
-                        reply, close = f"Failed to execute: {line} ({e})", False
-                    sock.sendall((reply + "\n").encode())
-                    if close:
-                        return
-        except OSError:
-            pass
-        finally:
-            with self._lock:
-                self._socks.discard(sock)
-            try:
-                sock.close()
-            except OSError:
-                pass
+        sock.sendall((WELCOME + "\n").encode())
+        while self._running:
+            data = sock.recv(4096)
+            if not data:
+                break
+            buf += data
+            while b"\n" in buf:
+                raw, buf = buf.split(b"\n", 1)
+                line = raw.decode("utf-8", "replace").strip("\r")
+                if not line.strip():
+                    continue
+                self.commands.append(line)
+                del self.commands[:-1000]
+                try:
+                    reply, close = reply_for(self.backend, line)
+                except Exception as e:  # noqa: BLE001 - never kill the server on one command
+                    log.exception("dashboard: %r failed", line)
+                    reply, close = f"Failed to execute: {line} ({e})", False
+                sock.sendall((reply + "\n").encode())
+                if close:
+                    return

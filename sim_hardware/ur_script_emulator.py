@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ import numpy as np
 
 from pdlor.errors import LimitViolation, PdlorError, SafetyStop
 from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pdlor.sim_hardware.tcp_server import ThreadedTcpServer
 
 if TYPE_CHECKING:
     from pdlor.sim_hardware.ur10_controller import Ur10Controller
@@ -546,71 +546,19 @@ def _looks_complete(text: str) -> bool:
     return opened and depth <= 0 and text.rstrip().endswith("end")
 
 
-class ScriptServer:
+class ScriptServer(ThreadedTcpServer):
     """Port 30003: accepts programs as text. A program is complete as soon as its top-level
     block is closed (see :func:`_looks_complete`), otherwise after ``quiet_s`` without data.
     Nothing is sent back (UR's realtime state stream on this port is not emulated)."""
 
+    thread_name = "urscript"
+
     def __init__(self, on_program: Callable[[str], None], host: str = "127.0.0.1", port: int = 30003,
                  *, quiet_s: float = 0.3) -> None:
+        super().__init__(host, port)
         self.on_program = on_program
-        self.host = host
-        self.port = port
         self.quiet_s = quiet_s
-        self._listener: socket.socket | None = None
-        self._running = False
-        self._threads: list[threading.Thread] = []
-        self._socks: set[socket.socket] = set()
-        self._lock = threading.Lock()
         self.programs_received = 0
-
-    def start(self) -> None:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((self.host, self.port))
-        except OSError:
-            s.close()
-            raise
-        s.listen(8)
-        self.port = s.getsockname()[1]
-        self._listener = s
-        self._running = True
-        t = threading.Thread(target=self._accept_loop, name=f"urscript:{self.port}", daemon=True)
-        self._threads.append(t)
-        t.start()
-
-    def stop(self) -> None:
-        self._running = False
-        if self._listener is not None:
-            try:
-                self._listener.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            self._listener.close()
-        with self._lock:
-            socks = list(self._socks)
-        for s in socks:
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            s.close()
-        for t in self._threads:
-            t.join(2.0)
-
-    def _accept_loop(self) -> None:
-        assert self._listener is not None
-        while self._running:
-            try:
-                sock, _ = self._listener.accept()
-            except OSError:
-                return
-            with self._lock:
-                self._socks.add(sock)
-            t = threading.Thread(target=self._serve, args=(sock,), name="urscript-conn", daemon=True)
-            self._threads = [x for x in self._threads if x.is_alive()] + [t]
-            t.start()
 
     def _deliver(self, buf: bytearray) -> None:
         if buf.strip():
@@ -622,7 +570,7 @@ class ScriptServer:
                 log.exception("script port: program handler failed")
         buf.clear()
 
-    def _serve(self, sock: socket.socket) -> None:
+    def _serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         buf = bytearray()
         try:
             while self._running:
@@ -643,9 +591,3 @@ class ScriptServer:
         finally:
             if buf:
                 self._deliver(buf)
-            with self._lock:
-                self._socks.discard(sock)
-            try:
-                sock.close()
-            except OSError:
-                pass
