@@ -41,9 +41,8 @@ from typing import Literal
 
 import numpy as np
 
-from pdlor.control._fast import all_finite, rotvec_to_matrix
+from pdlor.control._fast import all_finite, matrix_to_rotvec, rotvec_to_matrix
 from pdlor.errors import ConfigError, LimitViolation
-from pdlor.geometry import matrix_to_rotvec
 
 Vec6 = tuple[float, float, float, float, float, float]
 
@@ -164,8 +163,12 @@ def _check_pose(name: str, T: object) -> np.ndarray:
         raise LimitViolation(f"{name}: not numeric") from e
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise LimitViolation(f"{name}: expected a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6 or np.linalg.det(R) < 0.0:
+    # R^T R = I and det R > 0, in scalar arithmetic (runs every tick via set_reference).
+    (a, b, c), (d, e, f), (g, h, i) = T[:3, :3].tolist()
+    err = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
+              abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if not (err <= 1e-6) or det < 0.0:
         raise LimitViolation(f"{name}: rotation part is not a proper rotation matrix")
     return T.copy()
 

@@ -37,11 +37,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
 
+from pdlor.control import _fast
 from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.pd_force import PdForceConfig, PdForceController
@@ -139,13 +141,15 @@ def _step_toward(T_from: np.ndarray, T_to: np.ndarray, max_m: float, max_rad: fl
     """T_from moved toward T_to by at most max_m and max_rad (base frame)."""
     out = T_to.copy()
     d = T_to[:3, 3] - T_from[:3, 3]
-    n = float(np.linalg.norm(d))
+    dx, dy, dz = d.tolist()
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
     if n > max_m:
         out[:3, 3] = T_from[:3, 3] + d * (max_m / n)
-    rv = matrix_to_rotvec(T_to[:3, :3] @ T_from[:3, :3].T)
-    th = float(np.linalg.norm(rv))
+    rv = _fast.matrix_to_rotvec(T_to[:3, :3] @ T_from[:3, :3].T)
+    rx, ry, rz = rv.tolist()
+    th = math.sqrt(rx * rx + ry * ry + rz * rz)
     if th > max_rad:
-        out[:3, :3] = rotvec_to_matrix(rv * (max_rad / th)) @ T_from[:3, :3]
+        out[:3, :3] = _fast.rotvec_to_matrix(rv * (max_rad / th)) @ T_from[:3, :3]
     return out
 
 

@@ -29,6 +29,7 @@ The wrench given to ``check`` should be the gravity-compensated external wrench 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -136,6 +137,12 @@ class SafetySupervisor:
         self._qhi = np.asarray(c.q_max_rad, float)
         self._dqmax = np.asarray(c.dq_max_rad_s, float)
         self._kmax = np.asarray(c.stiffness_max, float)
+        # float tuples for the per-tick checks (scalar comparisons beat numpy on 3/6-vectors)
+        self._lo_l = tuple(self._lo.tolist())
+        self._hi_l = tuple(self._hi.tolist())
+        self._qlo_l = tuple(self._qlo.tolist())
+        self._qhi_l = tuple(self._qhi.tolist())
+        self._dqmax_l = tuple(self._dqmax.tolist())
         self._latched = False
         self._reason: str | None = None
         self._estop = False
@@ -191,11 +198,28 @@ class SafetySupervisor:
     def _workspace_violation(self, q: np.ndarray) -> str | None:
         if self.kin is None:
             return None
+        (lx, ly, lz), (hx, hy, hz) = self._lo_l, self._hi_l
         for frame in self.cfg.workspace_frames:
-            p = self.kin.fk(q, frame)[:3, 3]
-            if (p < self._lo).any() or (p > self._hi).any():
+            T = self.kin.fk(q, frame)
+            x, y, z = T[0, 3], T[1, 3], T[2, 3]
+            if not (lx <= x <= hx and ly <= y <= hy and lz <= z <= hz):
+                p = T[:3, 3]
                 return f"{frame} at {np.round(p, 4).tolist()} m outside the workspace box"
         return None
+
+    def _joint_violation(self, ql: list[float]) -> str | None:
+        lo, hi = self._qlo_l, self._qhi_l
+        for j in range(6):
+            if not lo[j] <= ql[j] <= hi[j]:
+                return f"joint {j} at {ql[j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}]"
+        return None
+
+    def _speed_violation(self, dql: list[float]) -> str | None:
+        m = self._dqmax_l
+        if all(-m[j] <= dql[j] <= m[j] for j in range(6)):
+            return None
+        j = max(range(6), key=lambda i: abs(dql[i]) - m[i])  # the worst joint, as np.argmax
+        return f"joint {j} speed {dql[j]:.3f} rad/s over the limit {m[j]:.3f}"
 
     def _state_violation(self, q: np.ndarray, dq: np.ndarray | None, wrench: np.ndarray | None,
                          safety_mode: int | None) -> str | None:
@@ -208,19 +232,25 @@ class SafetySupervisor:
         if wrench is not None:
             if wrench.shape != (6,) or not all_finite(wrench):
                 return "wrench not finite or not 6 values"
-            fn = float(np.sqrt(wrench[0] ** 2 + wrench[1] ** 2 + wrench[2] ** 2))
-            if fn > self.cfg.force_limit_n:
-                return f"force {fn:.1f} N over the limit {self.cfg.force_limit_n:.1f} N"
-            tn = float(np.sqrt(wrench[3] ** 2 + wrench[4] ** 2 + wrench[5] ** 2))
-            if tn > self.cfg.torque_limit_nm:
-                return f"torque {tn:.3f} N*m over the limit {self.cfg.torque_limit_nm:.3f} N*m"
-        if (q < self._qlo).any() or (q > self._qhi).any():
-            j = int(np.argmax((q < self._qlo) | (q > self._qhi)))
-            return f"joint {j} at {q[j]:.4f} rad outside [{self._qlo[j]:.4f}, {self._qhi[j]:.4f}]"
-        if dq is not None and (np.abs(dq) > self._dqmax).any():
-            j = int(np.argmax(np.abs(dq) - self._dqmax))
-            return f"joint {j} speed {dq[j]:.3f} rad/s over the limit {self._dqmax[j]:.3f}"
-        return self._workspace_violation(q)
+            why = self._wrench_violation(wrench)
+            if why is not None:
+                return why
+        why = self._joint_violation(q.tolist())
+        if why is None and dq is not None:
+            why = self._speed_violation(dq.tolist())
+        return why if why is not None else self._workspace_violation(q)
+
+    def _force_torque_norms(self, wrench: np.ndarray) -> tuple[float, float]:
+        w0, w1, w2, w3, w4, w5 = wrench.tolist()
+        return math.sqrt(w0 * w0 + w1 * w1 + w2 * w2), math.sqrt(w3 * w3 + w4 * w4 + w5 * w5)
+
+    def _wrench_violation(self, wrench: np.ndarray) -> str | None:
+        fn, tn = self._force_torque_norms(wrench)
+        if fn > self.cfg.force_limit_n:
+            return f"force {fn:.1f} N over the limit {self.cfg.force_limit_n:.1f} N"
+        if tn > self.cfg.torque_limit_nm:
+            return f"torque {tn:.3f} N*m over the limit {self.cfg.torque_limit_nm:.3f} N*m"
+        return None
 
     def check(self, arm_state: object, wrench: np.ndarray | None, now_s: float) -> SafetyVerdict:
         """Evaluate every rule for this tick. ``arm_state`` needs ``q_rad`` and ``dq_rad_s``
@@ -250,13 +280,18 @@ class SafetySupervisor:
         q = np.asarray(q_cmd, dtype=np.float64)
         if q.shape != (6,) or not all_finite(q):
             return "joint command not finite or not 6 values"
-        if (q < self._qlo).any() or (q > self._qhi).any():
+        ql = q.tolist()
+        lo, hi = self._qlo_l, self._qhi_l
+        if not all(lo[j] <= ql[j] <= hi[j] for j in range(6)):
             return "joint command beyond the joint limits"
         if q_now is not None and dt_s is not None and dt_s > 0.0:
-            speed = np.abs(q - np.asarray(q_now, dtype=np.float64)) / dt_s
-            if (speed > self._dqmax * (1.0 + 1e-6)).any():
-                j = int(np.argmax(speed - self._dqmax))
-                return f"joint command implies {speed[j]:.3f} rad/s on joint {j} (limit {self._dqmax[j]:.3f})"
+            qn = np.asarray(q_now, dtype=np.float64).tolist()
+            m = self._dqmax_l
+            tol = 1.0 + 1e-6
+            if not all(abs(ql[j] - qn[j]) / dt_s <= m[j] * tol for j in range(6)):
+                speed = [abs(ql[j] - qn[j]) / dt_s for j in range(6)]
+                j = max(range(6), key=lambda i: speed[i] - m[i])
+                return f"joint command implies {speed[j]:.3f} rad/s on joint {j} (limit {m[j]:.3f})"
         return self._workspace_violation(q) if workspace else None
 
     def validate_joint_command(self, q_cmd: np.ndarray, arm_state: object | None = None,

@@ -84,6 +84,9 @@ class WrenchProcessor:
         self._r = np.asarray(c.ctrl_position_ft_m, dtype=np.float64).copy()
         self._R_ft_ctrl = rotvec_to_matrix(np.asarray(c.ctrl_rotvec_ft_rad, dtype=np.float64))
         self._base = c.output_axes == "base"
+        self._g_b_l = tuple(float(v) for v in self._g_b)
+        self._com_l = tuple(float(v) for v in self._com)
+        self._r_l = tuple(float(v) for v in self._r)
         self._filt = np.zeros(6)
         self._have_filt = False
         self._ext_ft = np.zeros(6)
@@ -115,17 +118,34 @@ class WrenchProcessor:
         returns the last output unchanged (the caller's safety check sees the NaN)."""
         w = np.asarray(wrench_ft, dtype=np.float64)
         R = np.asarray(R_base_ft, dtype=np.float64)
-        if w.shape != (6,) or not all_finite(w) or not all_finite(R):
+        if w.shape != (6,) or R.shape != (3, 3) or not all_finite(w) or not all_finite(R):
             return self._out.copy()
-        ext = w - self.bias_ft - self.gravity_ft(R)
-        self._ext_ft[:] = ext
-        f = ext[:3]
-        tau = ext[3:] - cross3(self._r, f)
+        # Scalar arithmetic (numpy calls on 3-vectors cost ~1-5 us each; this runs at 500 Hz).
+        # Same formulas as gravity_ft(): f_g = m R^T g_b, tau_g = c x f_g.
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+        gx, gy, gz = self._g_b_l
+        mass = self._m
+        fgx = mass * (r00 * gx + r10 * gy + r20 * gz)
+        fgy = mass * (r01 * gx + r11 * gy + r21 * gz)
+        fgz = mass * (r02 * gx + r12 * gy + r22 * gz)
+        cx, cy, cz = self._com_l
+        w0, w1, w2, w3, w4, w5 = w.tolist()
+        b0, b1, b2, b3, b4, b5 = self.bias_ft.tolist()
+        fx, fy, fz = w0 - b0 - fgx, w1 - b1 - fgy, w2 - b2 - fgz
+        tx = w3 - b3 - (cy * fgz - cz * fgy)
+        ty = w4 - b4 - (cz * fgx - cx * fgz)
+        tz = w5 - b5 - (cx * fgy - cy * fgx)
+        self._ext_ft[:] = (fx, fy, fz, tx, ty, tz)
+        # transport to the control point: tau_ctrl = tau - r x f
+        rx, ry, rz = self._r_l
+        tx, ty, tz = tx - (ry * fz - rz * fy), ty - (rz * fx - rx * fz), tz - (rx * fy - ry * fx)
         if self._base:
-            out = np.concatenate([R @ f, R @ tau])
+            out = np.array((r00 * fx + r01 * fy + r02 * fz, r10 * fx + r11 * fy + r12 * fz,
+                            r20 * fx + r21 * fy + r22 * fz, r00 * tx + r01 * ty + r02 * tz,
+                            r10 * tx + r11 * ty + r12 * tz, r20 * tx + r21 * ty + r22 * tz))
         else:
             Rt = self._R_ft_ctrl.T
-            out = np.concatenate([Rt @ f, Rt @ tau])
+            out = np.concatenate([Rt @ np.array((fx, fy, fz)), Rt @ np.array((tx, ty, tz))])
         fc = self.cfg.cutoff_hz
         if fc is not None and dt_s > 0.0:
             if self._have_filt:

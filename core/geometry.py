@@ -7,6 +7,7 @@ vectors are converted only in the UR driver (:func:`rotvec_to_quat`, :func:`quat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,33 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
         s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
         q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
     return quat_normalize(np.array(q))
+
+
+def _rotation_to_quat_fast(T: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w; w >= 0) of the rotation block of ``T`` (3x3 or 4x4), in
+    scalar arithmetic (same result as :func:`matrix_to_quat` for a proper rotation matrix).
+    No validation: for matrices the code itself produced (forward kinematics)."""
+    r = T.tolist()
+    r00, r01, r02 = r[0][0], r[0][1], r[0][2]
+    r10, r11, r12 = r[1][0], r[1][1], r[1][2]
+    r20, r21, r22 = r[2][0], r[2][1], r[2][2]
+    t = r00 + r11 + r22
+    if t > 0.0:
+        s = 2.0 * math.sqrt(t + 1.0)
+        x, y, z, w = (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        x, y, z, w = 0.25 * s, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        x, y, z, w = (r01 + r10) / s, 0.25 * s, (r12 + r21) / s, (r02 - r20) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        x, y, z, w = (r02 + r20) / s, (r12 + r21) / s, 0.25 * s, (r10 - r01) / s
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        n = -n
+    return np.array((x / n, y / n, z / n, w / n))
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
@@ -116,6 +144,26 @@ class Pose:
         object.__setattr__(self, "quat_xyzw", quat_normalize(q))
 
     @classmethod
+    def trusted(cls, position_m: np.ndarray, quat_xyzw: np.ndarray, frame: str = "base",
+                child: str = "tool0") -> Pose:
+        """A Pose without re-validation, for values the code itself produced (e.g. forward
+        kinematics in a 500 Hz loop): ``position_m`` must already be a finite float64 (3,)
+        array and ``quat_xyzw`` a unit float64 (4,) array with w >= 0. The arrays are taken
+        as they are (not copied). Anything from outside goes through the normal constructor."""
+        p = object.__new__(cls)
+        object.__setattr__(p, "position_m", position_m)
+        object.__setattr__(p, "quat_xyzw", quat_xyzw)
+        object.__setattr__(p, "frame", frame)
+        object.__setattr__(p, "child", child)
+        return p
+
+    @classmethod
+    def from_matrix_trusted(cls, T: np.ndarray, frame: str = "base", child: str = "tool0") -> Pose:
+        """:meth:`from_matrix` without validation, for a finite rigid transform the code itself
+        computed (forward kinematics): about 10x faster."""
+        return cls.trusted(T[:3, 3].copy(), _rotation_to_quat_fast(T), frame, child)
+
+    @classmethod
     def identity(cls, frame: str = "base", child: str = "tool0") -> Pose:
         return cls(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), frame, child)
 
@@ -145,7 +193,10 @@ class Pose:
 
     def as_array(self) -> np.ndarray:
         """``[x, y, z, qx, qy, qz, qw]``: the wire layout."""
-        return np.concatenate([self.position_m, self.quat_xyzw])
+        out = np.empty(7)
+        out[:3] = self.position_m
+        out[3:] = self.quat_xyzw
+        return out
 
     def inverse(self) -> Pose:
         return Pose.from_matrix(np.linalg.inv(self.matrix()), self.child, self.frame)

@@ -32,6 +32,7 @@ import numpy as np
 
 from pdlor import messages as m
 from pdlor.clock import Clock, SteppedClock, WallClock
+from pdlor.control._fast import all_finite
 from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig, PipelineOutput
 from pdlor.drivers.base import ArmState, DeviceSet, RobotMode, SafetyMode
 from pdlor.errors import (
@@ -715,7 +716,7 @@ class ControlLoop:
             q, dq = st.q_rad, st.dq_rad_s
             tcp = st.tcp_pose_b.as_array()
             robot_mode = int(st.robot_mode) if not self._device_fault else int(RobotMode.DISCONNECTED)
-            if float(np.max(np.abs(dq))) > 1e-3:
+            if max(map(abs, dq.tolist())) > 1e-3:
                 status |= m.STATUS_MOVING
         return m.ArmStateMsg(_finite_or_zero(q), _finite_or_zero(dq), tcp, self.counters.ticks, robot_mode,
                              self._wire_safety_mode(st), int(_MODE_TO_WIRE[self.pipe.mode]), status,
@@ -734,7 +735,7 @@ class ControlLoop:
 
 def _finite_or_zero(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
-    return a if np.all(np.isfinite(a)) else np.where(np.isfinite(a), a, 0.0)
+    return a if all_finite(a) else np.where(np.isfinite(a), a, 0.0)
 
 
 def _nan_state(now_s: float) -> ArmState:

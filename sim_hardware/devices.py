@@ -356,17 +356,18 @@ class SimArm(Arm):
         with self.world.lock:
             self._require_readable()
             w = self.world
-            key = (w.steps, self.robot_mode, self._safety, id(w))
+            rm = self.robot_mode
+            key = (w.steps, rm, self._safety)
             c = self._read_cache
             if c is not None and c[0] == key:
                 st = c[1]
-                return ArmState(st.stamp_s, st.q_rad.copy(), st.dq_rad_s.copy(), st.tcp_pose_b, st.robot_mode,
+                return ArmState(st.stamp_s, st.q_rad.copy(), st.dq_rad_s.copy(), st.tcp_pose_b, rm,
                                 st.safety_mode)
-            q, dq = w.joint_state()
-            T = w.kinematics.fk(q, "tool0")
-            st = ArmState(w.clock.now_s(), q, dq, Pose.from_matrix(T, "base", "tool0"), self.robot_mode, self._safety)
-            self._read_cache = (key, ArmState(st.stamp_s, q.copy(), dq.copy(), st.tcp_pose_b, st.robot_mode,
-                                              st.safety_mode))
+            q, dq = w.joint_state()  # fresh copies, finite (PyBullet state)
+            # The pose comes from our own kinematics: no re-validation (Pose.from_matrix_trusted).
+            pose = Pose.from_matrix_trusted(w.kinematics.fk(q, "tool0"), "base", "tool0")
+            st = ArmState(w.clock.now_s(), q, dq, pose, rm, self._safety)
+            self._read_cache = (key, ArmState(st.stamp_s, q.copy(), dq.copy(), pose, rm, st.safety_mode))
             return st
 
     # -------------------------------------------------------------- commands
@@ -377,7 +378,17 @@ class SimArm(Arm):
             raise SafetyStop(f"{self.name}: {op} refused: {self._safety.name} ({self.protective_stop_reason})")
 
     def _check_q(self, name: str, q: object) -> np.ndarray:
-        a = check_vector(name, q)
+        if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (6,):
+            # Fast path (the 500 Hz servo stream): one finite check and the limits in floats.
+            a = q.copy()
+            lo, hi = self._q_min_l, self._q_max_l
+            vals = a.tolist()
+            if not math.isfinite(sum(vals)) and not all(math.isfinite(x) for x in vals):
+                raise LimitViolation(f"{name}: contains NaN or inf: {a}")
+            if all(lo[i] <= x <= hi[i] for i, x in enumerate(vals)):
+                return a
+        else:
+            a = check_vector(name, q)
         if np.any(a < self._q_min) or np.any(a > self._q_max):
             bad = np.nonzero((a < self._q_min) | (a > self._q_max))[0].tolist()
             raise LimitViolation(f"{self.name}: {name} outside the joint limits at joints {bad}: {a}")
@@ -557,8 +568,9 @@ class SimForceTorque(ForceTorqueSensor):
 
     def read(self) -> Wrench:
         with self.world.lock:
-            w = self.raw() - self._bias
-            return Wrench.from_array(self.world.clock.now_s(), w, "ft_sensor")
+            w = self.raw()
+            w -= self._bias
+            return Wrench(self.world.clock.now_s(), w[:3], w[3:], "ft_sensor")
 
     def zero(self) -> None:
         with self.world.lock:

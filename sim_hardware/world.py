@@ -410,6 +410,7 @@ class SimWorld:
         # is taken about it.
         self._ft_com_offset = np.asarray(
             pb.getDynamicsInfo(self.arm_id, self.ft_joint, physicsClientId=cid)[3], dtype=np.float64)
+        self._ft_com_xyz = tuple(float(v) for v in self._ft_com_offset)
         self._labels[(self.arm_id, self.flange_link)] = ("flange", "end_flange")
         for i, li in enumerate(self.peg_links):
             self._labels[(self.arm_id, li)] = ("peg", f"peg{i}")
@@ -418,7 +419,29 @@ class SimWorld:
         self._kd = [cfg.joint_velocity_gain] * 6
 
         self._build_rack()
+        self._filter_static_contacts()
         self.reset()
+
+    def _filter_static_contacts(self) -> None:
+        """Skip contact pairs that cannot change the motion: the floor, the rack and the tool
+        flanges are static (mass 0) and the arm's ``base_link`` is welded to the fixed base, so
+        their mutual contacts only cost solver time (they were 5 of the 5 contact points of the
+        idle cell and ~25 % of a physics step). Contacts between the moving arm links (and the
+        tool) and the static bodies are unchanged."""
+        cid = self.cid
+        static = [self.floor_id, self.rack_id, *self.tool_ids]
+        for i, a in enumerate(static):
+            na = pb.getNumJoints(a, physicsClientId=cid)
+            for b in static[i + 1:]:
+                nb = pb.getNumJoints(b, physicsClientId=cid)
+                for la in range(-1, na):
+                    for lb in range(-1, nb):
+                        pb.setCollisionFilterPair(a, b, la, lb, 0, physicsClientId=cid)
+        fixed_links = [-1, self.link_index["base_link"]] if "base_link" in self.link_index else [-1]
+        for li in fixed_links:
+            for b in static:
+                for lb in range(-1, pb.getNumJoints(b, physicsClientId=cid)):
+                    pb.setCollisionFilterPair(self.arm_id, b, li, lb, 0, physicsClientId=cid)
 
     def _build_rack(self) -> None:
         cfg, cid = self.config, self.cid
@@ -636,8 +659,8 @@ class SimWorld:
             c = self._q_cache
             if c is None or c[0] != self._steps:
                 st = pb.getJointStates(self.arm_id, self.joint_ids, physicsClientId=self.cid)
-                q = np.fromiter((s[0] for s in st), dtype=np.float64, count=6)
-                dq = np.fromiter((s[1] for s in st), dtype=np.float64, count=6)
+                q = np.array([s[0] for s in st])
+                dq = np.array([s[1] for s in st])
                 c = self._q_cache = (self._steps, q, dq)
             return c[1].copy(), c[2].copy()
 
@@ -666,13 +689,18 @@ class SimWorld:
         PyBullet's reaction at the sensor joint plus the contact model's wrench (N, N*m)."""
         with self.lock:
             self._check_open()
-            r = pb.getJointState(self.arm_id, self.ft_joint, physicsClientId=self.cid)[2]
+            fx, fy, fz, tx, ty, tz = pb.getJointState(self.arm_id, self.ft_joint, physicsClientId=self.cid)[2]
             # PyBullet reports the reaction that the parent exerts on the child (the tool), axes
             # of the child's frame, moment about the child's centre of mass; the tool exerts the
-            # opposite on the sensor. Move the moment to the measurement point (link origin).
-            w = -np.asarray(r, dtype=np.float64)
-            w[3:] += np.cross(self._ft_com_offset, w[:3])
-            return w + self._contact_wrench_ft
+            # opposite on the sensor. Move the moment to the measurement point (link origin):
+            # tau += c x f with f = -reaction (scalar arithmetic: np.cross on 3-vectors costs
+            # tens of microseconds).
+            cx, cy, cz = self._ft_com_xyz
+            fx, fy, fz = -fx, -fy, -fz
+            w = np.array((fx, fy, fz, cy * fz - cz * fy - tx, cz * fx - cx * fz - ty, cx * fy - cy * fx - tz))
+            if self._contact_model is not None:
+                w += self._contact_wrench_ft
+            return w
 
     # ------------------------------------------------------------------ objects
 
