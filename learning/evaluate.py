@@ -1,7 +1,9 @@
 """Evaluate a reference policy on ``pdlor/ToolAssembly-v0``.
 
 ``python -m pdlor.learning.evaluate --task single-tool --policy spiral --episodes 200 --seed 0``
-prints the success rate, failure rate, mean return and mean/peak |Fz| (N) and |Tz| (N*m);
+prints the success rate, failure rate, mean return, mean/peak |Fz| (N) and |Tz| (N*m) (the
+insertion-axis force and the torque about it, at the sensor) and the peak |F| and |T| (norms,
+what the failure limits 100 N and 1 N*m apply to);
 episode ``i`` is reset with seed ``seed + i``.
 """
 
@@ -44,6 +46,9 @@ def evaluate(task: str, policy_name: str, episodes: int, seed: int, **env_kwargs
         "mean_return": agg["return"], "mean_steps": agg["steps"],
         "mean_abs_fz_n": agg["mean_abs_fz_n"], "mean_peak_abs_fz_n": agg["peak_abs_fz_n"],
         "mean_abs_tz_nm": agg["mean_abs_tz_nm"], "mean_peak_abs_tz_nm": agg["peak_abs_tz_nm"],
+        "mean_peak_f_n": agg["peak_f_n"], "mean_peak_t_nm": agg["peak_t_nm"],
+        "max_peak_f_n": float(np.max([s["peak_f_n"] for s in stats])),
+        "max_peak_t_nm": float(np.max([s["peak_t_nm"] for s in stats])),
         "policy_steps_per_s": steps / wall, "wall_s": wall,
     }
 
@@ -57,9 +62,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--one-peg", action="store_true", help="single central peg (fast variant)")
+    p.add_argument("--max-episode-steps", type=int, default=None,
+                   help="diagnostic only: override the task's 100 policy steps")
+    p.add_argument("--handoff-error-mm", type=float, default=None,
+                   help="diagnostic only: override the 2 mm hand-off position error")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args(argv)
-    r = evaluate(a.task, a.policy, a.episodes, a.seed, one_peg=a.one_peg)
+    kw: dict = {"one_peg": a.one_peg}
+    if a.max_episode_steps is not None:
+        kw["max_episode_steps"] = a.max_episode_steps
+    if a.handoff_error_mm is not None:
+        kw["handoff_position_error_m"] = a.handoff_error_mm * 1e-3
+    r = evaluate(a.task, a.policy, a.episodes, a.seed, **kw)
+    r.update({k: v for k, v in kw.items() if k != "one_peg"})
     if a.json:
         print(json.dumps(r))
     else:

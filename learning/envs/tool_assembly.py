@@ -175,6 +175,7 @@ class InProcessBackend:
         self.T_nominal_goal = np.eye(4)
         self.T_believed = np.eye(4)
         self.reference_offset_b = np.zeros(3)
+        self.reference_rot_b = np.eye(3)
         self.T_start = np.eye(4)
         self.ref_travel_m = 0.0
         self.ref_progress_m = 0.0
@@ -219,6 +220,7 @@ class InProcessBackend:
         T_start[2, 3] += lift
         c.reset_flange(T_start, "cell")
         self.reference_offset_b[:] = 0.0
+        self.reference_rot_b = np.eye(3)
         # reference path: from the start pose along z_tool to the believed goal + overtravel
         self.T_start = T_start
         self.ref_travel_m = float(z_tool @ (Tb[:3, 3] - T_start[:3, 3])) + cfg.insertion_overtravel_m
@@ -237,13 +239,23 @@ class InProcessBackend:
     def _reference(self) -> np.ndarray:
         T = self.T_start.copy()
         T[:3, 3] += T[:3, 2] * self.ref_progress_m + self.reference_offset_b
+        T[:3, :3] = self.reference_rot_b @ T[:3, :3]
         return T
 
-    def set_reference_offset(self, offset_b_m: np.ndarray) -> None:
-        """Shift the admittance reference laterally (scripted search policies only), m."""
+    def set_reference_offset(self, offset_b_m: np.ndarray,
+                             rotvec_b_rad: np.ndarray | None = None) -> None:
+        """Shift the admittance reference (scripted search policies only): translation
+        ``offset_b_m`` (3,) m and, if given, a rotation ``rotvec_b_rad`` (3,) rad applied on the
+        left of the start orientation (base/cell axes)."""
         off = np.asarray(offset_b_m, dtype=np.float64)
         if off.shape != (3,) or not np.all(np.isfinite(off)):
             raise LimitViolation(f"reference offset must be 3 finite values (m), got {offset_b_m!r}")
+        if rotvec_b_rad is not None:
+            rv = np.asarray(rotvec_b_rad, dtype=np.float64)
+            if rv.shape != (3,) or not np.all(np.isfinite(rv)) or np.linalg.norm(rv) > 0.2:
+                raise LimitViolation(f"reference rotation must be 3 finite values within 0.2 rad, "
+                                     f"got {rotvec_b_rad!r}")
+            self.reference_rot_b = rotvec_to_matrix(rv)
         self.reference_offset_b[:] = off
         self.ctrl.set_reference(self._reference())
 
@@ -262,6 +274,8 @@ class InProcessBackend:
         failed = False
         peak_f = 0.0
         peak_t = 0.0
+        peak_fn = 0.0
+        peak_tn = 0.0
         sum_fz = 0.0
         sum_tz = 0.0
         ext = np.zeros(6)
@@ -284,6 +298,7 @@ class InProcessBackend:
             f = float(np.linalg.norm(ext[:3]))
             t = float(np.linalg.norm(ext[3:]))
             peak_f, peak_t = max(peak_f, abs(ext[2])), max(peak_t, abs(ext[5]))
+            peak_fn, peak_tn = max(peak_fn, f), max(peak_tn, t)
             sum_fz += abs(ext[2])
             sum_tz += abs(ext[5])
             if f > cfg.force_limit_n or t > cfg.torque_limit_nm:
@@ -299,7 +314,8 @@ class InProcessBackend:
         return {
             "T_flange": c.flange_pose_cell(), "wrench_ext_ft": ext, "failed": failed,
             "success": success, "peg_depths_m": depths, "peak_abs_fz_n": peak_f,
-            "peak_abs_tz_nm": peak_t, "mean_abs_fz_n": sum_fz / self.n_ctrl,
+            "peak_abs_tz_nm": peak_t, "peak_f_n": peak_fn, "peak_t_nm": peak_tn,
+            "mean_abs_fz_n": sum_fz / self.n_ctrl,
             "mean_abs_tz_nm": sum_tz / self.n_ctrl,
         }
 
@@ -396,11 +412,14 @@ class ToolAssemblyEnv(gym.Env):
     def compute_reward(self, achieved_goal, desired_goal, info):
         return self.reward_fn(achieved_goal, desired_goal, info)
 
-    def set_reference_offset(self, offset_b_m: np.ndarray) -> None:
+    def set_reference_offset(self, offset_b_m: np.ndarray,
+                             rotvec_b_rad: np.ndarray | None = None) -> None:
         """Scripted policies only (NOT part of the action space; a learned policy only sets the
-        stiffness): shift of the admittance reference path in the cell/base axes, (3,) m. It
-        stays in force until the next call or reset. Non-finite input raises LimitViolation."""
-        self.backend.set_reference_offset(offset_b_m)
+        stiffness): shift of the admittance reference path in the cell/base axes, (3,) m, and
+        optionally its orientation (rotation vector applied on the left of the start
+        orientation, rad, at most 0.2). It stays in force until the next call or reset.
+        Non-finite or out-of-range input raises LimitViolation and changes nothing."""
+        self.backend.set_reference_offset(offset_b_m, rotvec_b_rad)
 
     def robot_state(self) -> dict[str, np.ndarray]:
         """Scripted policies only: the robot's own flange pose, admittance reference and peg tip
@@ -418,6 +437,8 @@ class _EpisodeStats:
         self.sum_tz = 0.0
         self.peak_fz = 0.0
         self.peak_tz = 0.0
+        self.peak_f = 0.0
+        self.peak_t = 0.0
         self.n = 0
 
     def add(self, r: dict[str, Any]) -> None:
@@ -425,6 +446,8 @@ class _EpisodeStats:
         self.sum_tz += r["mean_abs_tz_nm"]
         self.peak_fz = max(self.peak_fz, r["peak_abs_fz_n"])
         self.peak_tz = max(self.peak_tz, r["peak_abs_tz_nm"])
+        self.peak_f = max(self.peak_f, r["peak_f_n"])
+        self.peak_t = max(self.peak_t, r["peak_t_nm"])
         self.n += 1
 
     def summary(self, success: bool, failed: bool, steps: int) -> dict[str, float]:
@@ -432,4 +455,4 @@ class _EpisodeStats:
         return {"success": float(success), "failure": float(failed), "return": self.ret,
                 "steps": float(steps), "mean_abs_fz_n": self.sum_fz / n,
                 "peak_abs_fz_n": self.peak_fz, "mean_abs_tz_nm": self.sum_tz / n,
-                "peak_abs_tz_nm": self.peak_tz}
+                "peak_abs_tz_nm": self.peak_tz, "peak_f_n": self.peak_f, "peak_t_nm": self.peak_t}

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import pdlor.learning  # noqa: F401  (registers the env)
+from pdlor.errors import LimitViolation
 from pdlor.learning.envs.tool_assembly import SparseGoalReward, ToolAssemblyConfig, ToolAssemblyEnv
 
 
@@ -144,3 +145,74 @@ def test_multi_tool_randomises_tool_and_pose():
 def test_daemon_backend_seam_is_explicit():
     with pytest.raises(NotImplementedError, match="daemon"):
         ToolAssemblyEnv(backend="daemon")
+
+
+def test_episodes_do_not_depend_on_history():
+    """Episode ``seed`` must play out the same whatever ran before it in the same env (PyBullet
+    keeps contact caches across a teleport; the cell rebuilds its world on reset)."""
+    def run(env, seed, n=30):
+        obs, _ = env.reset(seed=seed)
+        out = [obs["observation"].copy()]
+        for k in range(n):
+            a = np.array([1, 1, 0.3, 0, 0, 1] if k < 15 else [0.2, 0.2, 0.3, 0, 0, 0], np.float32)
+            obs, *_ = env.step(a)
+            out.append(obs["observation"].copy())
+        return np.asarray(out)
+
+    fresh = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.0008)
+    used = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.0008)
+    try:
+        a = run(fresh, 5)
+        run(used, 4)
+        b = run(used, 5)
+        assert np.array_equal(a, b)
+    finally:
+        fresh.close()
+        used.close()
+
+
+def test_reference_offset_seam_rejects_bad_input_and_applies_nothing(env):
+    env.reset(seed=0)
+    ref0 = env.unwrapped.robot_state()["T_reference"]
+    for bad in (np.array([np.nan, 0, 0]), np.zeros(2), [0.0, 0.0, np.inf]):
+        with pytest.raises(LimitViolation):
+            env.unwrapped.set_reference_offset(bad)
+    with pytest.raises(LimitViolation):
+        env.unwrapped.set_reference_offset(np.zeros(3), np.array([0.5, 0.0, 0.0]))  # > 0.2 rad
+    assert np.array_equal(env.unwrapped.robot_state()["T_reference"], ref0)
+    env.unwrapped.set_reference_offset(np.array([0.001, 0.0, 0.0]))
+    ref1 = env.unwrapped.robot_state()["T_reference"]
+    assert ref1[0, 3] - ref0[0, 3] == pytest.approx(0.001)
+
+
+@pytest.mark.slow
+def test_scripted_spiral_policy_inserts_three_pegs():
+    """The scripted baseline (contact, spiral search, drop detection, compliant insertion) puts
+    all three pegs to full depth from a 0.5 mm / 2 degree hand-off error on most seeded
+    episodes, without breaching a limit. Per-episode outcomes are chaotic (contact; rounding
+    changes in the controller flip single episodes), so the claim is a count, not a seed list.
+    (At the default 2 mm error the 2 s episode is too short for the search to cover the disc;
+    see docs/readme/tasks.md.)"""
+    from pdlor.learning.reference_policies import ContactSpiralPolicy
+
+    e = ToolAssemblyEnv(handoff_position_error_m=0.0005)
+    try:
+        spiral = ContactSpiralPolicy()
+        infos = []
+        for seed in range(6):
+            obs, _ = e.reset(seed=seed)
+            spiral.reset()
+            while True:
+                obs, _, term, trunc, info = e.step(spiral(obs, e))
+                if term or trunc:
+                    infos.append(info)
+                    break
+        wins = [i for i in infos if i["is_success"]]
+        assert len(wins) >= 3, [i["episode_stats"] for i in infos]
+        assert not any(i["failure"] for i in infos)
+        for i in wins:
+            assert np.all(i["peg_depths_m"] > 0.0144 - e.cfg.success_depth_tolerance_m)
+            assert i["episode_stats"]["peak_f_n"] < e.cfg.force_limit_n
+            assert i["episode_stats"]["peak_t_nm"] < e.cfg.torque_limit_nm
+    finally:
+        e.close()
