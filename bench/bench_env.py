@@ -1,10 +1,13 @@
-"""Policy steps per second of pdlor/ToolAssembly-v0 in-process, and contact-cell physics speed.
+"""Policy steps per second of pdlor/ToolAssembly-v0 in-process (one process, one core).
 
-python bench/bench_env.py [--episodes 3] [--one-peg]
-Prints, per task: policy steps/s (20 ms policy steps), simulated seconds per wall second, and
-the p50/p99 of the wall time of one policy step, with a fixed mid stiffness action (which spends
-most of the episode blocked on the face under a 2 mm hand-off error: the slow, many-contact case)
-and with no hand-off error (free insertion).
+python bench/bench_env.py [--episodes 3] [--repeats 3] [--pegs 1,3]
+Prints, per task and peg count, the median over ``--repeats`` runs of: policy steps/s (20 ms
+policy steps), simulated seconds per wall second, and the p50/p99 wall time of one policy step.
+Three workloads: a fixed mid stiffness action under the default 2 mm / 2 deg hand-off error
+(pegs blocked on the face, then usually the torque limit ends the episode), the scripted spiral
+policy under the default error (pegs sliding on the face under 10 N: the slow, many-contact
+case that dominates training), and no hand-off error (free insertion). The machine is shared:
+run it on an idle core and read the spread of the repeats.
 """
 
 from __future__ import annotations
@@ -15,17 +18,24 @@ import time
 import numpy as np
 
 
-def run(task: str, episodes: int, one_peg: bool, **kw) -> dict:
+def run(task: str, episodes: int, one_peg: bool, workload: str) -> dict:
     from pdlor.learning.envs.tool_assembly import ToolAssemblyEnv
+    from pdlor.learning.reference_policies import ContactSpiralPolicy
 
+    kw = {}
+    if workload == "free":
+        kw = {"handoff_position_error_m": 0.0, "handoff_orientation_error_rad": 0.0}
     env = ToolAssemblyEnv(task=task, one_peg=one_peg, **kw)
-    a = np.array([0.5, 0.5, 0.5, 0.5, 0.5, 0.5], np.float32)
+    fixed = np.full(6, 0.5, np.float32)
+    spiral = ContactSpiralPolicy()
     dts = []
     for ep in range(episodes):
-        env.reset(seed=ep)
+        obs, _ = env.reset(seed=ep)
+        spiral.reset()
         while True:
             t0 = time.perf_counter()
-            _, _, term, trunc, _ = env.step(a)
+            a = spiral(obs, env) if workload == "spiral" else fixed
+            obs, _, term, trunc, _ = env.step(a)
             dts.append(time.perf_counter() - t0)
             if term or trunc:
                 break
@@ -39,16 +49,20 @@ def run(task: str, episodes: int, one_peg: bool, **kw) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--pegs", default="1,3")
     a = p.parse_args()
-    for one_peg in (True, False):
+    labels = {"fixed": "fixed 0.5, 2mm/2deg", "spiral": "spiral, 2mm/2deg", "free": "fixed 0.5, no error"}
+    for pegs in [int(v) for v in a.pegs.split(",")]:
         for task in ("single-tool", "multi-tool"):
-            for label, kw in (("2mm/2deg hand-off", {}),
-                              ("no hand-off error", {"handoff_position_error_m": 0.0,
-                                                     "handoff_orientation_error_rad": 0.0})):
-                r = run(task, a.episodes, one_peg, **kw)
-                print(f"{task:11s} pegs={'1' if one_peg else '3'} {label:18s} steps={r['steps']:4d} "
-                      f"{r['policy_steps_per_s']:6.1f} policy steps/s  {r['sim_s_per_wall_s']:5.2f} sim-s/wall-s  "
-                      f"p50 {r['p50_ms']:5.1f} ms  p99 {r['p99_ms']:5.1f} ms")
+            for workload in ("fixed", "spiral", "free"):
+                rs = [run(task, a.episodes, pegs == 1, workload) for _ in range(a.repeats)]
+                sps = [r["policy_steps_per_s"] for r in rs]
+                med = rs[int(np.argsort(sps)[len(sps) // 2])]
+                print(f"{task:11s} pegs={pegs} {labels[workload]:20s} steps={med['steps']:4d} "
+                      f"median {med['policy_steps_per_s']:6.1f} policy steps/s [{min(sps):.0f}-{max(sps):.0f}] "
+                      f"{med['sim_s_per_wall_s']:5.2f} sim-s/wall-s  p50 {med['p50_ms']:5.1f} ms  "
+                      f"p99 {med['p99_ms']:5.1f} ms", flush=True)
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ class ContactSpiralPolicy:
     def __init__(self, pitch_m: float = 0.12e-3, search_speed_m_s: float = 0.02,
                  max_radius_m: float = 2.6e-3, contact_force_n: float = 4.0,
                  search_force_n: float = 10.0,
-                 insert_force_n: float = 15.0, drop_m: float = 0.3e-3,
+                 insert_force_n: float = 8.0, drop_m: float = 0.3e-3,
                  retry_after_steps: int = 3, landing_m: float = 4.0e-3,
                  landing_force_n: float = 6.0, peg_length_m: float = 0.0144,
                  max_rate_rad_s: float = 30.0, friction: float = 0.3,

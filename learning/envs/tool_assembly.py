@@ -28,6 +28,15 @@ pose relative to the tool's nominal mated pose, same units and scales as [0:6].
 Action: Box(0, 1, (6,)): stiffness (x, y, z, rx, ry, rz) mapped linearly to [k_min, k_max] of
 :class:`~pdlor.control.admittance.AdmittanceConfig`.
 
+Scripted-baseline seams (NOT part of the RL interface; a learned policy only sets the
+stiffness): ``env.set_reference_offset(offset_m, rotvec_rad=None)`` shifts/turns the admittance
+reference path, ``env.robot_state()`` gives what the robot itself knows (flange pose, admittance
+reference, peg tips by forward kinematics; never the hole pose). The scripted spiral search of
+:mod:`pdlor.learning.reference_policies` uses them.
+
+Each reset rebuilds the contact cell's PyBullet world (about 6 ms): episode ``seed`` plays out
+the same whatever ran before it (Bullet's contact caches would otherwise carry over).
+
 Termination: success (every peg within ``success_depth_tolerance_m`` of full depth, 14.4 mm, with
 |F| < force limit and |T| < torque limit) or failure (|F| or |T| of the compensated wrench over
 its limit at any control step). Truncation: ``max_episode_steps`` (100) reached.
