@@ -68,7 +68,8 @@ class DaemonConfig:
     clock: Literal["realtime", "lockstep"] = "realtime"
     """Clock mode (see the module docstring)."""
     hardware: Literal["sim", "fake", "real", "hil"] = "sim"
-    """Devices: sim (PyBullet world), fake (kinematic fakes), real/hil (not available yet)."""
+    """Devices: sim (PyBullet world), fake (kinematic fakes), real (the RTDE / CAN / RealSense
+    drivers on the ``[hardware]`` devices) or hil (the same drivers against ``pdlor sim robot``)."""
     camera: bool = True
     """Publish camera frames."""
     camera_rate_hz: float = 30.0
@@ -103,16 +104,21 @@ class DaemonConfig:
             raise ConfigError("spin_s must be in [0, 0.01]")
         if not self.listen and not self.connect:
             raise ConfigError("give at least one listen or connect endpoint")
+        if self.clock == "lockstep" and self.hardware in ("real", "hil"):
+            raise ConfigError(f"hardware {self.hardware!r} runs on the wall clock; lockstep needs sim or fake")
 
 
 @dataclass(frozen=True)
 class DaemonFile:
     """A whole daemon config file: ``[daemon]``, ``[pipeline]`` (with its nested tables such as
-    ``[pipeline.safety]``) and ``[sim]`` (:class:`~pdlor.sim_hardware.world.SimWorldConfig`)."""
+    ``[pipeline.safety]``), ``[sim]`` (:class:`~pdlor.sim_hardware.world.SimWorldConfig`) and
+    ``[hardware]`` (:class:`~pdlor.hardware.HardwareConfig`: ``[hardware.arm]``,
+    ``[hardware.ft]``, ``[hardware.camera]``, ``[hardware.hil]``; real and hil only)."""
 
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     sim: Any = None
+    hardware: Any = None
 
 
 def load_config(path: str | Path | None) -> DaemonFile:
@@ -124,9 +130,9 @@ def load_config(path: str | Path | None) -> DaemonFile:
             data = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise ConfigError(f"cannot read config {path}: {e}") from e
-    unknown = sorted(set(data) - {"daemon", "pipeline", "sim"})
+    unknown = sorted(set(data) - {"daemon", "pipeline", "sim", "hardware"})
     if unknown:
-        raise ConfigError(f"{path}: unknown table(s) {unknown}; known: ['daemon', 'pipeline', 'sim']")
+        raise ConfigError(f"{path}: unknown table(s) {unknown}; known: ['daemon', 'pipeline', 'sim', 'hardware']")
     d = from_mapping(DaemonConfig, data.get("daemon", {}), "daemon")
     p = from_mapping(PipelineConfig, data.get("pipeline", {}), "pipeline")
     sim = None
@@ -134,7 +140,12 @@ def load_config(path: str | Path | None) -> DaemonFile:
         from pdlor.sim_hardware.world import SimWorldConfig
 
         sim = from_mapping(SimWorldConfig, data["sim"], "sim")
-    return DaemonFile(d, p, sim)
+    hw = None
+    if "hardware" in data:
+        from pdlor.hardware import HardwareConfig
+
+        hw = from_mapping(HardwareConfig, data["hardware"], "hardware")
+    return DaemonFile(d, p, sim, hw)
 
 
 # ============================================================================ zenoh side
@@ -240,8 +251,10 @@ class Daemon:
     """The daemon process: hardware, loop, Zenoh session. :meth:`run` blocks until stopped."""
 
     def __init__(self, cfg: DaemonConfig, pipeline_cfg: PipelineConfig | None = None, sim_cfg: Any = None,
-                 config_path: str | Path | None = None) -> None:
+                 config_path: str | Path | None = None, hardware_cfg: Any = None) -> None:
+        """``hardware_cfg``: :class:`~pdlor.hardware.HardwareConfig` for real/hil (None: defaults)."""
         self.cfg = cfg
+        self._hardware_cfg = hardware_cfg
         self._config_path = config_path
         self._camera_node: Any = None
         self.keys = m.keys(cfg.robot_id)
@@ -268,7 +281,13 @@ class Daemon:
     # ------------------------------------------------------------------ set-up
     def open(self) -> None:
         c = self.cfg
-        self._hw = build_hardware(c.hardware, c.rate_hz, self.lockstep, self._sim_cfg)
+        if c.hardware in ("real", "hil"):
+            from pdlor.hardware import build_device_hardware
+
+            self._hw = build_device_hardware(c.hardware, self._hardware_cfg, camera=c.camera,
+                                             camera_rate_hz=c.camera_rate_hz, config_path=self._config_path)
+        else:
+            self._hw = build_hardware(c.hardware, c.rate_hz, self.lockstep, self._sim_cfg)
         try:
             self._session = open_session(c.listen, c.connect, shared_memory=c.shared_memory)
             self._sink = ZenohSink(self._session, self.keys)
@@ -669,8 +688,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-camera", action="store_true", help="do not render/publish camera frames")
     p.add_argument("--lockstep-camera", choices=["request", "cadence", "off"],
                    help="lockstep rendering (default request)")
+    g = p.add_argument_group("real and hil hardware (override the [hardware] tables)")
+    g.add_argument("--ur-host", help="UR controller address (ur_rtde: fixed ports 30004/29999/30003)")
+    g.add_argument("--can-interface", help="python-can interface of the F/T board (real; default socketcan)")
+    g.add_argument("--can-channel", help="CAN channel of the F/T board (default can0)")
+    g.add_argument("--can-bitrate", type=int, help="CAN bit rate handed to the interface (bit/s)")
+    g.add_argument("--can-connect", action="append", metavar="ENDPOINT",
+                   help="bus option connect=[...] (real with interface pdlor_zenoh), repeatable")
+    g.add_argument("--camera-serial", help="RealSense serial number (real; default: the first found)")
+    g.add_argument("--hil-endpoint", metavar="ENDPOINT", help="Zenoh endpoint of `pdlor sim robot` "
+                   "(hil; default tcp/127.0.0.1:7460)")
+    g.add_argument("--hil-sim-id", help=f"key space name of the simulator (hil; default {m.DEFAULT_SIM_ROBOT_ID})")
+    g.add_argument("--hil-spawn", action="store_true", help="hil: start `pdlor sim robot` as a child process")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     return p
+
+
+def _hardware_from_args(args: argparse.Namespace, base: Any) -> Any:
+    """The [hardware] config with the command-line overrides applied (imports the drivers
+    only when needed)."""
+    names = ("ur_host", "can_interface", "can_channel", "can_bitrate", "can_connect", "camera_serial",
+             "hil_endpoint", "hil_sim_id")
+    if base is None and not args.hil_spawn and all(getattr(args, n, None) is None for n in names):
+        return None
+    from pdlor.hardware import HardwareConfig
+
+    h = base or HardwareConfig()
+    try:
+        arm, ft, cam, hil = h.arm, h.ft, h.camera, h.hil
+        if args.ur_host is not None:
+            arm = dataclasses.replace(arm, host=args.ur_host)
+        fto: dict[str, Any] = {}
+        if args.can_interface is not None:
+            fto["interface"] = args.can_interface
+        if args.can_channel is not None:
+            fto["channel"] = args.can_channel
+        if args.can_bitrate is not None:
+            fto["bitrate"] = args.can_bitrate
+        if args.can_connect:
+            fto["bus_options"] = {**ft.bus_options, "connect": list(args.can_connect)}
+        ft = dataclasses.replace(ft, **fto)
+        if args.camera_serial is not None:
+            cam = dataclasses.replace(cam, serial=args.camera_serial)
+        hilo: dict[str, Any] = {}
+        if args.hil_endpoint is not None:
+            hilo["endpoint"] = args.hil_endpoint
+        if args.hil_sim_id is not None:
+            hilo["sim_id"] = args.hil_sim_id
+        if args.hil_spawn:
+            hilo["spawn"] = True
+        hil = dataclasses.replace(hil, **hilo)
+        return dataclasses.replace(h, arm=arm, ft=ft, camera=cam, hil=hil)
+    except ValueError as e:  # ConfigError from a __post_init__
+        raise ConfigError(str(e)) from None
 
 
 def config_from_args(args: argparse.Namespace) -> DaemonFile:
@@ -698,7 +768,7 @@ def config_from_args(args: argparse.Namespace) -> DaemonFile:
         d = dataclasses.replace(f.daemon, **over)
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    return DaemonFile(d, f.pipeline, f.sim)
+    return DaemonFile(d, f.pipeline, f.sim, _hardware_from_args(args, f.hardware))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -710,7 +780,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"pdlor daemon: config error: {e}", file=sys.stderr)
         return 2
-    d = Daemon(fc.daemon, fc.pipeline, fc.sim, args.config)
+    d = Daemon(fc.daemon, fc.pipeline, fc.sim, args.config, fc.hardware)
     signal.signal(signal.SIGTERM, d.request_stop)
     signal.signal(signal.SIGINT, d.request_stop)
     try:

@@ -153,6 +153,16 @@ def frame_name(code: int) -> str:
 
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 DEFAULT_ROBOT_ID = "ur10"
+DEFAULT_SIM_ROBOT_ID = "ur10-sim"
+"""Key space name of ``pdlor sim robot`` (the simulated cell for hardware-in-the-loop runs).
+It uses the keys of :data:`KEY_TABLE` under ``pdlor/<sim id>/``: ``alive`` (liveliness while
+it runs), ``state/arm`` (``ARM_STATE``, physics ground truth, 100 Hz), ``state/wrench``
+(``WRENCH``, the raw physics F/T wrench in ``ft_sensor`` before its CAN encoding) and
+``internal/camera/*`` (frames of its renderer process) republished on
+``camera/{color,depth,intrinsics}``, which the HIL daemon pushes into a librealsense software
+device. It serves no ``info``/``cmd/*``: commands
+reach the simulated arm only through RTDE. The F/T board answers on the CAN-over-Zenoh key
+``pdlor/can/<channel>`` (:mod:`pdlor.drivers.zenoh_can`)."""
 KEY_PREFIX = "pdlor"
 
 

@@ -8,6 +8,8 @@ import sys
 DEVICES = {
     "ur10": ("pdlor.sim_hardware.ur10_controller", "simulated UR10 controller: RTDE 30004, dashboard 29999, script 30003"),
     "ati": ("pdlor.sim_hardware.ati_sim", "simulated ATI F/T sensor answering NETCANOEM on a CAN bus"),
+    "robot": ("pdlor.sim_hardware.robot_sim", "the whole cell over one physics world: UR10 (RTDE), ATI F/T "
+              "(CAN over Zenoh), camera frames (Zenoh), for --hardware hil"),
 }
 
 
