@@ -41,8 +41,9 @@ from typing import Literal
 
 import numpy as np
 
-from pdlor.control._fast import all_finite, matrix_to_rotvec, rotvec_to_matrix
+from pdlor.control._fast import all_finite, rotvec_to_matrix
 from pdlor.errors import ConfigError, LimitViolation
+from pdlor.geometry import matrix_to_rotvec
 
 Vec6 = tuple[float, float, float, float, float, float]
 

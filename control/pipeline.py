@@ -50,7 +50,7 @@ from pdlor.control.pd_force import PdForceConfig, PdForceController
 from pdlor.control.safety import SafetyConfig, SafetySupervisor, SafetyVerdict
 from pdlor.control.smoothing import JointSmoother, SmootherConfig
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
-from pdlor.errors import ConfigError, LifecycleError, LimitViolation
+from pdlor.errors import ConfigError, LifecycleError, LimitViolation, SafetyStop
 from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
 
 
@@ -258,6 +258,10 @@ class ControlPipeline:
         if self._mode is not ControlMode.POSITION:
             raise LifecycleError(f"set_joint_target needs POSITION mode (now {self._mode.value})")
         q = self.safety.validate_joint_command(q_rad)
+        if self.safety.recovery:
+            why = self.safety.recovery_violation(q)
+            if why is not None:
+                raise SafetyStop(f"joint target refused: {why}")
         self._q_joint_target = q.copy()
         self._feed(now_s)
 
@@ -268,6 +272,7 @@ class ControlPipeline:
         LimitViolation (not a rigid transform, outside the workspace) or LifecycleError."""
         if self._mode is ControlMode.POSITION:
             raise LifecycleError("set_target_pose needs ADMITTANCE or PD_FORCE mode")
+        self._refuse_in_recovery("set_target_pose")
         T = np.asarray(T_base, dtype=np.float64)
         if frame is not None and frame != self.frame:
             if frame != "tool0":
@@ -283,6 +288,7 @@ class ControlPipeline:
         offset axes (base-aligned by default)."""
         if self._mode is ControlMode.POSITION:
             raise LifecycleError("set_pose_offset needs ADMITTANCE or PD_FORCE mode")
+        self._refuse_in_recovery("set_pose_offset")
         o = np.asarray(offset6, dtype=np.float64)
         if o.shape != (6,) or not np.all(np.isfinite(o)):
             raise LimitViolation(f"pose offset: expected 6 finite values, got {offset6!r}")
@@ -314,10 +320,18 @@ class ControlPipeline:
         w = wrench_ft.as_array() if hasattr(wrench_ft, "as_array") else np.asarray(wrench_ft, float)
         self.wrench.zero(w, self.kin.fk(q_rad, "ft_sensor")[:3, :3])
 
-    def reset_safety(self) -> bool:
-        """Clear a latched stop (False while its cause persists). The next tick re-references
-        from the current command, holding position."""
-        return self.safety.reset()
+    def _refuse_in_recovery(self, what: str) -> None:
+        if self.safety.recovery:
+            raise SafetyStop(f"{what} refused in recovery ({self.safety.reason}): back away with a joint "
+                             "or pose move in POSITION mode (the compliant controller keeps yielding to "
+                             "the contact meanwhile)")
+
+    def reset_safety(self, allow_recovery: bool = True) -> bool:
+        """Clear a latched stop: True when released, to NORMAL or (a force, torque, joint-limit
+        or workspace violation persisting, ``allow_recovery``) to RECOVERY; False while another
+        cause persists. The next tick re-references from the current command, holding
+        position."""
+        return self.safety.reset(allow_recovery)
 
     # ------------------------------------------------------------------ the tick
     def _out(self, q, dq, verdict, T, ik_ok, status, w) -> PipelineOutput:
@@ -359,8 +373,21 @@ class ControlPipeline:
             q, dq = self.smoother.stop_update()
             return self._out(q, dq, verdict, None, True, f"stopping: {verdict.reason}", w_ctrl)
         if self._stopping:
+            if verdict.recovery and state_ok:
+                # Released into RECOVERY (in contact, or beyond a limit): restart ruckig, at rest,
+                # from what the arm's drives hold now (UR target_q; the measured q without it),
+                # not from our braked command: when a contact stopped the arm that command lies
+                # inside the obstacle, and sending it (or the measured, load-sagged q) would press
+                # harder. A joint target given since the reset is kept.
+                q_hold = getattr(arm_state, "target_q_rad", None)
+                q_hold = None if q_hold is None else np.asarray(q_hold, dtype=np.float64)
+                if q_hold is None or q_hold.shape != (6,) or not all_finite(q_hold):
+                    q_hold = q_meas
+                self.smoother.reset(q_hold, np.zeros(6))
             self._rereference_from_command(keep_goal=self._keep_goal)
             self._stopping = False
+        # RECOVERY runs at reduced joint speed; NORMAL at the configured limits
+        self.smoother.set_speed_scale(self.cfg.safety.recovery_speed_scale if verdict.recovery else 1.0)
         # 3. controller + IK
         ik_ok = True
         status = "ok"

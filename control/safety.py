@@ -19,9 +19,26 @@ watchdog: no command for > timeout        decelerate                     no
 ``SafetyVerdict.decelerate`` is True whenever the caller must output the decelerating
 command instead of the controller's (a latched stop or an expired watchdog);
 ``protective_stop`` is True while a stop is latched. :meth:`SafetySupervisor.reset` clears a
-latch only if the cause is gone in the latest :meth:`check` (the force is back under the
-limit, the arm back in its box...), else it returns False. The watchdog is armed by the first
-:meth:`feed_watchdog` and clears by itself on a fresh command.
+latch when the cause is gone in the latest :meth:`check` (NORMAL). The watchdog is armed by
+the first :meth:`feed_watchdog` and clears by itself on a fresh command.
+
+Recovery (UR-like): a :meth:`reset` while the cause persists would otherwise deadlock an arm
+stopped in contact (the force stays, the stop stays, motion is refused). For the *geometric*
+causes (force limit, torque limit, joint limit, workspace box) the reset instead enters
+RECOVERY (``recovery`` True, UR safety mode 4): the latch is released, but
+
+* only motions that reduce the violation are accepted (:meth:`recovery_violation` for a joint
+  target: back inside the joint limits / the box, or, for a force or torque, a displacement of
+  the sensor along the external force / a rotation along the external torque, i.e. away from
+  the contact), and the pipeline runs them at ``recovery_speed_scale`` of its speed limits;
+* every check compares the violation with the lowest level seen since the reset (force and
+  torque norms, which recover together; distance outside the joint limits or the box): a level
+  over its limit rising more than its ``recovery_*_margin`` above that, or any other
+  violation, latches the stop again;
+* when the violation is gone the supervisor is back to NORMAL by itself.
+
+The other causes (emergency stop, robot stop/fault mode, non-finite state, joint speed) keep
+the plain latch: :meth:`reset` returns False while they persist.
 
 The wrench given to ``check`` should be the gravity-compensated external wrench at the sensor
 (``WrenchProcessor.external_ft``): the limits protect the sensor and the tool, not the payload.
@@ -35,7 +52,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pdlor.control._fast import all_finite
+from pdlor.control._fast import all_finite, matrix_to_rotvec
 from pdlor.errors import ConfigError, LimitViolation
 
 # UR10 (CB3/e-series) joint limits: +-360 deg on every joint; speed 120 deg/s on base and
@@ -78,6 +95,23 @@ class SafetyConfig:
     """Joint speed limits (rad/s); UR10 default 120/120/180/180/180/180 deg/s."""
     stiffness_max: Vec6 = (10000.0, 10000.0, 10000.0, 200.0, 200.0, 200.0)
     """Highest admittance stiffness accepted: N/m (translation), N*m/rad (rotation)."""
+    recovery_enabled: bool = True
+    """A reset while a force/torque/joint-limit/workspace violation persists enters RECOVERY
+    (only motions that reduce it); False keeps the plain latch (reset refused)."""
+    recovery_speed_scale: float = 0.1
+    """Fraction of the smoother's joint speed limits used while in RECOVERY (0, 1]."""
+    recovery_force_margin_n: float = 5.0
+    """RECOVERY re-trips when the force norm (over its limit) rises more than this plus
+    ``recovery_wrench_margin_fraction`` of its lowest value since the reset above that value (N)."""
+    recovery_torque_margin_nm: float = 0.05
+    """Same for the torque norm (N*m)."""
+    recovery_wrench_margin_fraction: float = 0.2
+    """Relative part of the force/torque margins: contact forces jitter, and a position-controlled
+    arm released in contact settles to a somewhat different force (20 % of the level)."""
+    recovery_joint_margin_rad: float = 0.002
+    """Same for the distance beyond the joint limits (rad, summed over the joints)."""
+    recovery_position_margin_m: float = 0.002
+    """Same for the distance of the workspace frames outside the box (m, summed per axis)."""
 
     def __post_init__(self) -> None:
         for name in ("force_limit_n", "torque_limit_nm", "watchdog_timeout_s"):
@@ -93,6 +127,13 @@ class SafetyConfig:
         dq = np.asarray(self.dq_max_rad_s, float)
         if dq.shape != (6,) or np.any(~(dq > 0)):
             raise ConfigError("dq_max_rad_s must be 6 values > 0")
+        if not (0.0 < self.recovery_speed_scale <= 1.0):
+            raise ConfigError(f"recovery_speed_scale must be in (0, 1], got {self.recovery_speed_scale}")
+        for name in ("recovery_force_margin_n", "recovery_torque_margin_nm", "recovery_joint_margin_rad",
+                     "recovery_position_margin_m", "recovery_wrench_margin_fraction"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"{name} must be >= 0, got {v}")
 
 
 @dataclass(frozen=True)
@@ -106,10 +147,18 @@ class SafetyVerdict:
     decelerate: bool
     """Send the decelerating command (latched stop or expired watchdog)."""
     reason: str | None = None
-    """Why, when not ok."""
+    """Why, when not ok (in RECOVERY: the violation being recovered from)."""
+    recovery: bool = False
+    """RECOVERY: the output may be sent, at reduced speed (``recovery_speed_scale``)."""
 
 
 OK = SafetyVerdict(True, False, False, None)
+_RECOVERY_CLASS = {"force": "wrench", "torque": "wrench", "joint": "joint", "workspace": "workspace"}
+"""Violations a reset may recover from, and the recovery they start (force and torque are one:
+backing out of a contact changes both)."""
+_RECOVERABLE = tuple(_RECOVERY_CLASS)
+_WRENCH_EMA = 0.3
+"""Weight of the newest sample in RECOVERY's force/torque average (about 3 ticks)."""
 
 
 def _as6(name: str, v: object, n: int = 6) -> np.ndarray:
@@ -147,6 +196,14 @@ class SafetySupervisor:
         self._reason: str | None = None
         self._estop = False
         self._active: str | None = None  # cause seen in the latest check
+        self._kind: str | None = None  # its rule: mode, state, force, torque, joint, speed, workspace
+        self._recovery = False
+        self._rec_kind: str | None = None
+        self._rec_best: tuple[float, ...] = ()  # lowest violation levels seen since the reset
+        self._rec_ema: tuple[float, ...] = ()  # force/torque levels, moving average
+        self._rec_reason: str | None = None
+        self._last_q: np.ndarray | None = None
+        self._last_wrench: np.ndarray | None = None
         self._last_feed: float | None = None
         self._watchdog_expired = False
 
@@ -156,10 +213,18 @@ class SafetySupervisor:
         return self._latched
 
     @property
+    def recovery(self) -> bool:
+        """In RECOVERY: released by a reset while a recoverable violation persists."""
+        return self._recovery
+
+    @property
     def reason(self) -> str | None:
-        """Reason of the latched stop (or of the expired watchdog), None when all is well."""
+        """Reason of the latched stop (or ``recovery: <violation>``, or the expired watchdog),
+        None when all is well."""
         if self._latched:
             return self._reason
+        if self._recovery:
+            return f"recovery: {self._rec_reason}"
         return "watchdog expired" if self._watchdog_expired else None
 
     def feed_watchdog(self, now_s: float) -> None:
@@ -180,19 +245,111 @@ class SafetySupervisor:
         self._latch(reason)
 
     def _latch(self, reason: str) -> None:
+        self._recovery = False
         if not self._latched:
             self._latched = True
             self._reason = reason
 
-    def reset(self) -> bool:
-        """Clear a latched stop; False (and still latched) while the cause persists in the
-        latest check."""
+    def reset(self, allow_recovery: bool = True) -> bool:
+        """Clear a latched stop. Returns True when the latch is released: to NORMAL when the
+        latest check saw no cause, or to RECOVERY (see the module docstring) when a force,
+        torque, joint-limit or workspace violation persists (``recovery_enabled`` and
+        ``allow_recovery``). False, and still latched, while any other cause persists."""
         if self._active is not None:
-            return False
+            if not (allow_recovery and self.cfg.recovery_enabled and self._kind in _RECOVERABLE):
+                return False
+            kind = _RECOVERY_CLASS[self._kind]
+            levels = self._levels(kind, self._last_q, self._last_wrench)
+            if not all(math.isfinite(v) for v in levels):
+                return False  # nothing to compare a recovery with
+            self._recovery = True
+            self._rec_kind = kind
+            self._rec_reason = self._active
+            self._rec_best = levels
+            self._rec_ema = levels
+        else:
+            self._recovery = False
         self._latched = False
         self._estop = False
         self._reason = None
         return True
+
+    # ---------------------------------------------------------------- recovery
+    def _joint_excess(self, q: np.ndarray) -> float:
+        lo, hi = self._qlo_l, self._qhi_l
+        return sum(max(0.0, lo[j] - x, x - hi[j]) for j, x in enumerate(q.tolist()))
+
+    def _box_excess(self, q: np.ndarray) -> float:
+        if self.kin is None:
+            return 0.0
+        lo, hi = self._lo_l, self._hi_l
+        e = 0.0
+        for frame in self.cfg.workspace_frames:
+            p = self.kin.fk(q, frame)[:3, 3].tolist()
+            e += sum(max(0.0, lo[i] - p[i], p[i] - hi[i]) for i in range(3))
+        return e
+
+    def _levels(self, kind: str | None, q: np.ndarray | None, wrench: np.ndarray | None) -> tuple[float, ...]:
+        """Violation levels of recovery class ``kind``: (force norm N, torque norm N*m) for
+        ``wrench``, (rad beyond the joint limits,) or (m outside the box,); inf if unknown."""
+        if kind == "wrench":
+            return (math.inf, math.inf) if wrench is None else self._force_torque_norms(wrench)
+        if q is None:
+            return (math.inf,)
+        return (self._joint_excess(q),) if kind == "joint" else (self._box_excess(q),)
+
+    def _rose(self, levels: tuple[float, ...]) -> bool:
+        """In RECOVERY: a level over its limit rose more than its margin above its best.
+        Force and torque are judged on a short moving average (``_WRENCH_EMA``: contact forces
+        jitter tick to tick), which a real rise pushes over the margin within a tick or two."""
+        c, best = self.cfg, self._rec_best
+        if self._rec_kind == "wrench":
+            a = _WRENCH_EMA
+            levels = tuple((1.0 - a) * e + a * x for e, x in zip(self._rec_ema, levels, strict=True))
+            self._rec_ema = levels
+            fn, tn = levels
+            k = 1.0 + c.recovery_wrench_margin_fraction
+            return ((fn > c.force_limit_n and fn > k * best[0] + c.recovery_force_margin_n)
+                    or (tn > c.torque_limit_nm and tn > k * best[1] + c.recovery_torque_margin_nm))
+        m = c.recovery_joint_margin_rad if self._rec_kind == "joint" else c.recovery_position_margin_m
+        return levels[0] > best[0] + m
+
+    def recovery_violation(self, q_target: np.ndarray) -> str | None:
+        """In RECOVERY: why a joint target (rad) must be refused, None if it reduces the
+        violation. Joint limits / workspace: the target must lie closer to (or inside) the
+        limits or the box than the arm is now. Force / torque: the ``ft_sensor`` frame must move
+        along the external force (within 60 degrees; the environment pushes the tool away from
+        the contact) or, for the torque, turn along the external torque. Not in RECOVERY: None."""
+        if not self._recovery:
+            return None
+        q_now, w = self._last_q, self._last_wrench
+        kind = self._rec_kind
+        qt = np.asarray(q_target, dtype=np.float64)
+        if q_now is None:
+            return "recovery: no arm state yet"
+        if kind in ("joint", "workspace"):
+            now, then = self._levels(kind, q_now, None)[0], self._levels(kind, qt, None)[0]
+            if then < now or then == 0.0:
+                return None
+            what = "inside the joint limits" if kind == "joint" else "back into the workspace box"
+            return f"recovery from '{self._rec_reason}': the target does not move {what}"
+        if self.kin is None or w is None:
+            return "recovery: no kinematics or wrench to judge the direction"
+        T0, T1 = self.kin.fk(q_now, "ft_sensor"), self.kin.fk(qt, "ft_sensor")
+        R0 = T0[:3, :3]
+        # external force and torque in base axes (what the contact does to the tool)
+        d, f = T1[:3, 3] - T0[:3, 3], R0 @ w[:3]
+        rv, t = matrix_to_rotvec(T1[:3, :3] @ R0.T), R0 @ w[3:]
+        dn, fn = float(np.linalg.norm(d)), float(np.linalg.norm(f))
+        rn, tn = float(np.linalg.norm(rv)), float(np.linalg.norm(t))
+        # within 60 degrees of the force (translation) or of the torque (rotation)
+        if dn > 1e-9 and fn > 1e-6 and float(d @ f) >= 0.5 * dn * fn:
+            return None
+        if rn > 1e-9 and tn > 1e-9 and float(rv @ t) >= 0.5 * rn * tn:
+            return None
+        return (f"recovery from '{self._rec_reason}': the target does not move the tool away from the "
+                f"contact; move along the external force {np.round(f / max(fn, 1e-12), 3).tolist()} "
+                f"or turn along the external torque {np.round(t / max(tn, 1e-12), 3).tolist()} (base axes)")
 
     # ---------------------------------------------------------------- checks
     def _workspace_violation(self, q: np.ndarray) -> str | None:
@@ -222,9 +379,13 @@ class SafetySupervisor:
         return f"joint {j} speed {dql[j]:.3f} rad/s over the limit {m[j]:.3f}"
 
     def _state_violation(self, q: np.ndarray, dq: np.ndarray | None, wrench: np.ndarray | None,
-                         safety_mode: int | None) -> str | None:
+                         safety_mode: int | None, skip: str | None = None) -> str | None:
+        """The first violated rule's reason (None: all fine); its kind goes to ``_kind``.
+        ``skip``: a recovery class whose rules are left out (the other rules in RECOVERY)."""
+        self._kind = "mode"
         if safety_mode is not None and int(safety_mode) in _STOP_SAFETY_MODES:
             return f"robot safety mode {int(safety_mode)} (stop/fault)"
+        self._kind = "state"
         if q.shape != (6,) or not all_finite(q):
             return "joint position not finite or not 6 values"
         if dq is not None and (dq.shape != (6,) or not all_finite(dq)):
@@ -232,13 +393,20 @@ class SafetySupervisor:
         if wrench is not None:
             if wrench.shape != (6,) or not all_finite(wrench):
                 return "wrench not finite or not 6 values"
-            why = self._wrench_violation(wrench)
+            why = self._wrench_violation(wrench) if skip != "wrench" else None
             if why is not None:
                 return why
-        why = self._joint_violation(q.tolist())
+        self._kind = "joint"
+        why = self._joint_violation(q.tolist()) if skip != "joint" else None
         if why is None and dq is not None:
+            self._kind = "speed"
             why = self._speed_violation(dq.tolist())
-        return why if why is not None else self._workspace_violation(q)
+        if why is None and skip != "workspace":
+            self._kind = "workspace"
+            why = self._workspace_violation(q)
+        if why is None:
+            self._kind = None
+        return why
 
     def _force_torque_norms(self, wrench: np.ndarray) -> tuple[float, float]:
         w0, w1, w2, w3, w4, w5 = wrench.tolist()
@@ -247,8 +415,10 @@ class SafetySupervisor:
     def _wrench_violation(self, wrench: np.ndarray) -> str | None:
         fn, tn = self._force_torque_norms(wrench)
         if fn > self.cfg.force_limit_n:
+            self._kind = "force"
             return f"force {fn:.1f} N over the limit {self.cfg.force_limit_n:.1f} N"
         if tn > self.cfg.torque_limit_nm:
+            self._kind = "torque"
             return f"torque {tn:.3f} N*m over the limit {self.cfg.torque_limit_nm:.3f} N*m"
         return None
 
@@ -263,27 +433,54 @@ class SafetySupervisor:
         mode = getattr(arm_state, "safety_mode", None)
         cause = self._state_violation(q, dq, w, mode)
         self._active = cause
+        self._last_q, self._last_wrench = q, w
+        recovering = False
         if cause is not None:
-            self._latch(cause)
+            if self._recovery and _RECOVERY_CLASS.get(self._kind or "") == self._rec_kind:
+                levels = self._levels(self._rec_kind, q, w)
+                kind = self._kind
+                other = self._state_violation(q, dq, w, mode, skip=self._rec_kind)
+                if other is None:
+                    self._kind = kind
+                if other is not None:
+                    self._active = other
+                    self._latch(other)
+                elif self._rose(levels):
+                    self._latch(f"{cause} (rose during recovery)")
+                else:
+                    cur = self._rec_ema if self._rec_kind == "wrench" else levels
+                    self._rec_best = tuple(min(a, b) for a, b in zip(self._rec_best, cur, strict=True))
+                    recovering = True
+            else:
+                self._latch(cause)
+        elif self._recovery:
+            self._recovery = False  # the violation is gone: NORMAL
         if self._latched:
             return SafetyVerdict(False, True, True, self._reason)
         self._watchdog_expired = (self._last_feed is not None
                                   and now_s - self._last_feed > self.cfg.watchdog_timeout_s)
         if self._watchdog_expired:
-            return SafetyVerdict(False, False, True, "watchdog expired")
+            return SafetyVerdict(False, False, True, "watchdog expired", recovering)
+        if recovering:
+            return SafetyVerdict(True, False, False, f"recovery: {self._rec_reason}", True)
         return OK
 
     # ---------------------------------------------------------------- validation
     def joint_command_violation(self, q_cmd: np.ndarray, q_now: np.ndarray | None,
                                 dt_s: float | None, workspace: bool = True) -> str | None:
-        """Why ``q_cmd`` must not be sent, or None. Non-raising form for the control loop."""
+        """Why ``q_cmd`` must not be sent, or None. Non-raising form for the control loop.
+        In RECOVERY from a joint-limit violation, a command beyond the limits is accepted when
+        it is no further beyond them than ``q_now`` (moving back)."""
         q = np.asarray(q_cmd, dtype=np.float64)
         if q.shape != (6,) or not all_finite(q):
             return "joint command not finite or not 6 values"
         ql = q.tolist()
         lo, hi = self._qlo_l, self._qhi_l
         if not all(lo[j] <= ql[j] <= hi[j] for j in range(6)):
-            return "joint command beyond the joint limits"
+            back = (self._recovery and self._rec_kind == "joint" and q_now is not None
+                    and self._joint_excess(q) <= self._joint_excess(np.asarray(q_now, dtype=np.float64)) + 1e-12)
+            if not back:
+                return "joint command beyond the joint limits"
         if q_now is not None and dt_s is not None and dt_s > 0.0:
             qn = np.asarray(q_now, dtype=np.float64).tolist()
             m = self._dqmax_l

@@ -119,7 +119,9 @@ class JointSmoother:
         self._otg = Ruckig(6, c.dt_s)
         self._inp = InputParameter(6)
         self._out = OutputParameter(6)
-        self._vmax = np.asarray(c.v_max_rad_s, dtype=np.float64)
+        self._vmax_cfg = np.asarray(c.v_max_rad_s, dtype=np.float64)
+        self._vmax = self._vmax_cfg.copy()
+        self._speed_scale = 1.0
         self._v_stream = c.stream_velocity_fraction * self._vmax
         self._lead_s = c.stream_horizon_s - c.dt_s
         self._inv_dt = 1.0 / c.dt_s
@@ -134,6 +136,25 @@ class JointSmoother:
         self.initialized = False
         self._mode = -1
         self._set_mode(self._GOAL)
+
+    @property
+    def speed_scale(self) -> float:
+        """Fraction of ``v_max_rad_s`` in use (1 unless :meth:`set_speed_scale` lowered it)."""
+        return self._speed_scale
+
+    def set_speed_scale(self, scale: float) -> None:
+        """Use ``scale`` x ``v_max_rad_s`` as the speed limits from the next cycle, (0, 1]
+        (the safety supervisor's RECOVERY runs at reduced speed); 1 restores the configured
+        limits. A current speed above a lowered limit is braked down by ruckig."""
+        s = float(scale)
+        if not (0.0 < s <= 1.0):
+            raise LimitViolation(f"speed scale must be in (0, 1], got {scale!r}")
+        if s == self._speed_scale:
+            return
+        self._speed_scale = s
+        self._vmax = self._vmax_cfg * s
+        self._v_stream = self.cfg.stream_velocity_fraction * self._vmax
+        self._inp.max_velocity = self._vmax.tolist()
 
     @property
     def position(self) -> np.ndarray:

@@ -292,6 +292,7 @@ class ControlLoop:
         self._safety_every = max(1, int(round(self.cfg.rate_hz / self.cfg.safety_status_rate_hz)))
         self._trips = 0
         self._was_latched = False
+        self._was_recovery = False
         self._ctrl_frame = pcfg.controlled_frame if pcfg.controlled_frame in m.FRAMES else "tcp"
         self._ctrl_flags = 0x0002 if pcfg.wrench.output_axes == "base" else 0
         self.started = False
@@ -501,8 +502,11 @@ class ControlLoop:
         mode = int(st.safety_mode) if st is not None else int(SafetyMode.FAULT)
         if self._estop:
             return int(SafetyMode.ROBOT_EMERGENCY_STOP)
-        if self.pipe.safety.latched and mode == SafetyMode.NORMAL:
-            return int(SafetyMode.PROTECTIVE_STOP)
+        if mode == SafetyMode.NORMAL:
+            if self.pipe.safety.latched:
+                return int(SafetyMode.PROTECTIVE_STOP)
+            if self.pipe.safety.recovery:
+                return int(SafetyMode.RECOVERY)
         return mode
 
     def _next(self, name: str) -> int:
@@ -564,10 +568,11 @@ class ControlLoop:
         if st is None:
             raise LifecycleError("reset: the arm does not answer")
         self.pipe.safety.check(st, None, now)  # refresh the supervisor's view of the new state
-        self.pipe.reset_safety()
+        self.pipe.reset_safety(allow_recovery=False)
         self.pipe.safety.disarm_watchdog()
         self.pipe.reset_reference(st)
         self._was_latched = self.pipe.safety.latched
+        self._was_recovery = self.pipe.safety.recovery
         if not self._was_latched:
             self._publish_event(m.SafetyRule.NONE, "world reset", now)
         self._publish_tick(True)
@@ -634,14 +639,22 @@ class ControlLoop:
             self._publish_event(m.SafetyRule.WATCHDOG, f"watchdog expired: no command for {tmo:g} s, braking"
                                 if wd else "watchdog cleared: commands arrive again", now)
         # 3. finish a reset request (the check above saw the unlocked arm)
+        hold = False
         if reset is not None:
             self._reset_requested = None
             latched = self._finish_reset(reset, now)
+            # Into RECOVERY: this tick's output is the braking cycle's command, which may lie in
+            # the obstacle; send nothing, the next tick restarts from the measured arm.
+            hold = self.pipe.safety.recovery
         self._was_latched = latched
+        recovery = self.pipe.safety.recovery
+        if self._was_recovery and not recovery and not latched:
+            self._publish_event(m.SafetyRule.NONE, "recovery complete: the violation is gone, back to normal", now)
+        self._was_recovery = recovery
         # 4. command the arm (a simulated UR in protective stop brakes on its own)
         arm_stopped = self._has_pstop and st is not None and st.safety_mode != SafetyMode.NORMAL
         if out.q_cmd_rad is not None and st is not None and not arm_stopped and not self._device_fault \
-                and not latched:
+                and not latched and not hold:
             try:
                 self._arm.servo_joint(out.q_cmd_rad)
             except SafetyStop:
@@ -670,9 +683,16 @@ class ControlLoop:
         """Clear the pipeline's latch if its cause is gone; returns whether still latched."""
         if self.pipe.reset_safety():
             self._estop = False
-            self._publish_event(m.SafetyRule.NONE, "protective stop reset", now_s)
-            self._publish_ack(m.CommandAck(int(m.MsgType.RESET_PROTECTIVE_STOP), True, reset[1],
-                                           "protective stop reset", stamp_s=now_s))
+            sup = self.pipe.safety
+            if sup.recovery:
+                why = (f"{sup.reason}: the cause persists; RECOVERY: only motions that reduce it are "
+                       f"accepted, at {sup.cfg.recovery_speed_scale:g} x speed; rising further stops again")
+                self._publish_event(rule_of(sup.reason), why, now_s)
+            else:
+                why = "protective stop reset"
+                self._publish_event(m.SafetyRule.NONE, why, now_s)
+            self._publish_ack(m.CommandAck(int(m.MsgType.RESET_PROTECTIVE_STOP), True, reset[1], why,
+                                           stamp_s=now_s))
             return False
         why = self.pipe.safety.reason or "cause persists"
         self._arm_protective_stop(why)

@@ -104,6 +104,9 @@ class ArmState:
     tcp_pose_b: Pose
     robot_mode: RobotMode = RobotMode.RUNNING
     safety_mode: SafetyMode = SafetyMode.NORMAL
+    target_q_rad: np.ndarray | None = None
+    """Joint positions the controller's drives are holding/tracking now (UR ``target_q``), when
+    the arm reports them; under load they differ from ``q_rad`` by the servo error."""
 
 
 @dataclass(frozen=True)

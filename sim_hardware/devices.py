@@ -362,12 +362,13 @@ class SimArm(Arm):
             if c is not None and c[0] == key:
                 st = c[1]
                 return ArmState(st.stamp_s, st.q_rad.copy(), st.dq_rad_s.copy(), st.tcp_pose_b, rm,
-                                st.safety_mode)
+                                st.safety_mode, st.target_q_rad.copy())  # type: ignore[union-attr]
             q, dq = w.joint_state()  # fresh copies, finite (PyBullet state)
             # The pose comes from our own kinematics: no re-validation (Pose.from_matrix_trusted).
             pose = Pose.from_matrix_trusted(w.kinematics.fk(q, "tool0"), "base", "tool0")
-            st = ArmState(w.clock.now_s(), q, dq, pose, rm, self._safety)
-            self._read_cache = (key, ArmState(st.stamp_s, q.copy(), dq.copy(), pose, rm, st.safety_mode))
+            tq = np.array(self._q_cmd, dtype=np.float64)
+            st = ArmState(w.clock.now_s(), q, dq, pose, rm, self._safety, tq)
+            self._read_cache = (key, ArmState(st.stamp_s, q.copy(), dq.copy(), pose, rm, st.safety_mode, tq.copy()))
             return st
 
     # -------------------------------------------------------------- commands

@@ -1,7 +1,8 @@
 """Lockstep daemons over real Zenoh: deterministic stepping, commands carried by step
 requests, camera frames on request (through Zenoh shared memory), malformed step requests,
-and the safety rules that need physics: the force limit (pegs driven into a tool flange) and
-the workspace box (a joint move whose path leaves the box), latched until reset."""
+and the safety rules that need physics: the force limit (pegs driven into a tool flange,
+then the UR-like recovery: reset in contact -> RECOVERY -> retreat -> NORMAL) and the
+workspace box (a joint move whose path leaves the box), latched until reset."""
 
 from __future__ import annotations
 
@@ -107,37 +108,57 @@ def _step_until(c, pred, n: int = 10, max_ticks: int = 3000):  # noqa: ANN001, A
 
 
 @pytest.mark.slow
-def test_force_limit_trips_a_latched_protective_stop(daemon_factory) -> None:
+def test_force_trip_in_contact_reset_recovery_retreat_normal(daemon_factory) -> None:
+    """Pegs pressed into a tool flange trip the force limit; a reset while the force persists
+    enters RECOVERY (UR safety mode 4) instead of deadlocking: a move further into the contact
+    is refused, a retreat is accepted, runs slowly, and leaving the violation gives NORMAL."""
     d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_force")
     with d.client() as c:
         r = c.step(5)
         p = r.arm.tcp_pose_b.copy()
-        p[2] = 0.05  # tool0 well below the rack top: the pegs hit the middle tool flange
+        p[2] = 0.19  # tool0 just above the contact with the middle tool flange
         c.step(1, m.MovePose(p, speed_m_s=0.1))
+        c.step(500)
+        c.step(500)
+        p[2] = 0.17  # then slowly down into it
+        c.step(1, m.MovePose(p, speed_m_s=0.005))
         r = _step_until(c, lambda r: r.safety.latched)
         assert r.safety.rule == m.SafetyRule.FORCE_LIMIT and "force" in r.safety.reason
         assert r.arm.protective_stop and r.arm.safety_mode == 3  # UR PROTECTIVE_STOP
         time.sleep(0.2)
         ev = [e for e in c.safety_events() if e.rule == m.SafetyRule.FORCE_LIMIT]
         assert ev and ev[0].latched, "the trip is reported on Zenoh"
-        # latched: motion is refused and the state says so. (What the arm does after a hard
-        # impact is the simulator's contact business; the stop must not clear by itself.)
-        r = c.step(200)
+        r = c.step(200)  # latched: it does not clear by itself, motion is refused
         assert r.arm.protective_stop and r.safety.latched
+        assert np.linalg.norm(r.wrench.wrench_ft[:3]) > 100.0, "still pressed into the flange"
         with pytest.raises(LimitViolation, match="protective stop"):
             c.step(1, m.MoveJoint(r.arm.q_rad + 0.01))
-        # reset (in lockstep it rides on a step): accepted once the contact force is under the
-        # limit, else refused with the reason, and the stop stays latched
+        # reset while the force persists: RECOVERY, not a refusal
         r = c.step(1, m.ResetProtectiveStop())
+        assert not r.safety.latched and not r.arm.protective_stop
+        assert r.arm.safety_mode == 4 and r.safety.safety_mode == 4  # UR RECOVERY
+        assert r.safety.reason.startswith("recovery: force")
+        r = c.step(20)
+        assert r.arm.safety_mode == 4, f"holding in contact does not re-trip: {r.safety.reason}"
+        down = r.arm.tcp_pose_b.copy()
+        down[2] -= 0.01
+        with pytest.raises(LimitViolation, match="away from the contact"):
+            c.step(1, m.MovePose(down))
+        up = r.arm.tcp_pose_b.copy()
+        up[2] += 0.03
+        r = c.step(1, m.MovePose(up))
+        r = _step_until(c, lambda r: r.arm.safety_mode != 4, n=2)
+        assert r.arm.safety_mode == 1 and not r.safety.latched, r.safety.reason  # NORMAL, not re-tripped
+        assert np.linalg.norm(r.wrench.wrench_ft[:3]) <= 100.0
         time.sleep(0.2)
-        if r.safety.latched:
-            assert c.last_rejection is not None and "persists" in c.last_rejection.reason
-            assert r.arm.protective_stop and r.arm.safety_mode == 3
-        else:
-            assert not r.arm.protective_stop and r.arm.safety_mode == 1
+        assert any("recovery complete" in e.reason for e in c.safety_events())
+        r = c.step(500)
+        r = c.step(500)
+        np.testing.assert_allclose(r.arm.tcp_pose_b[:3], up[:3], atol=1e-4)  # arrived, at full speed again
+        assert r.arm.safety_mode == 1 and np.linalg.norm(r.wrench.wrench_ft[:3]) < 20.0
 
 
-def test_workspace_box_trips_when_the_path_leaves_it(daemon_factory) -> None:
+def test_workspace_box_trips_when_the_path_leaves_it_and_recovery_refuses_going_further(daemon_factory) -> None:
     # tool0/flange start at x = 0.45 m, 0.515 m from the base axis; turning joint 0 swings the
     # flange along a circle through x = 0.515 m, outside a box that ends at x = 0.49 m, while
     # the move's end point is inside it (so the command itself is accepted).
@@ -153,11 +174,11 @@ def test_workspace_box_trips_when_the_path_leaves_it(daemon_factory) -> None:
         assert r.arm.safety_mode == 3 and r.arm.protective_stop
         r = c.step(300)
         assert r.arm.protective_stop and np.max(np.abs(r.arm.dq_rad_s)) < 1e-2
-        r = c.step(1, m.ResetProtectiveStop())  # still outside the box: refused
-        assert r.safety.latched and r.arm.protective_stop and r.arm.safety_mode == 3
-        time.sleep(0.2)
-        assert c.last_rejection is not None and "persists" in c.last_rejection.reason
-        assert "workspace" in c.last_rejection.reason
+        q_out = r.arm.q_rad.copy()
+        r = c.step(1, m.ResetProtectiveStop())  # still outside the box: RECOVERY
+        assert not r.safety.latched and r.arm.safety_mode == 4 and "workspace" in r.safety.reason
+        with pytest.raises(LimitViolation, match="workspace box"):  # further out: refused
+            c.step(1, m.MoveJoint(q_out + np.array([-0.2, 0, 0, 0, 0, 0])))
         # an episode reset puts the world back: arm at home, stop cleared, commands work
         r = c.reset_world()
         assert not r.safety.latched and not r.arm.protective_stop and r.arm.safety_mode == 1

@@ -1,6 +1,6 @@
 """Control pipeline end to end over the real UR10 kinematics, with a perfectly tracking arm
 (the measured state is the previous command): sign of compliance, jump-free mode switches,
-watchdog braking, protective stops, IK failure, bad commands."""
+watchdog braking, protective stops and recovery from them, IK failure, bad commands."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig
 from pdlor.control.safety import SafetyConfig
 from pdlor.drivers.base import ArmState, Wrench
-from pdlor.errors import LifecycleError, LimitViolation
+from pdlor.errors import LifecycleError, LimitViolation, SafetyStop
 from pdlor.geometry import Pose
 
 Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
@@ -169,7 +169,8 @@ def test_watchdog_brakes_to_zero_speed_within_150_ms_of_last_command(pipe, ur10)
     assert np.abs(out.q_cmd_rad - q_stop).max() < 1e-4
 
 
-def test_force_over_limit_latches_stop_and_never_outputs_controller(pipe, ur10) -> None:
+def test_force_over_limit_latches_stop_and_never_outputs_controller(ur10) -> None:
+    pipe = ControlPipeline(PipelineConfig(safety=SafetyConfig(recovery_enabled=False)), ur10)  # plain latch
     loop = Loop(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
@@ -187,6 +188,63 @@ def test_force_over_limit_latches_stop_and_never_outputs_controller(pipe, ur10) 
     assert pipe.reset_safety() is True
     out = loop.tick()
     assert out.status == "ok" and np.allclose(out.q_cmd_rad, q_hold, atol=1e-9)
+
+
+def test_reset_in_contact_enters_recovery_backs_away_slowly_and_returns_to_normal(pipe, ur10) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    z0 = ur10.fk(Q0, "ft_sensor")[2, 3]
+
+    def contact() -> np.ndarray:
+        """A stiff surface under the tool: 150 N up at the start, 0 N 5 mm higher."""
+        dz = ur10.fk(loop.q, "ft_sensor")[2, 3] - z0
+        return _ft_reading_for_force_at_flange(ur10, loop.q, np.array([0.0, 0.0, max(0.0, 150.0 * (1 - dz / 0.005))]))
+
+    assert loop.tick(contact()).verdict.protective_stop
+    for _ in range(10):
+        assert loop.tick(contact()).status.startswith("stopping: force")
+    assert pipe.reset_safety() is True and pipe.safety.recovery  # the force persists: RECOVERY
+    out = loop.tick(contact())
+    assert out.verdict.recovery and out.verdict.ok and out.status == "ok"
+    J = ur10.jacobian(loop.q, "ft_sensor")
+    down = loop.q + np.linalg.solve(J, np.array([0.0, 0.0, -0.01, 0.0, 0.0, 0.0]))
+    up = loop.q + np.linalg.solve(J, np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]))
+    with pytest.raises(SafetyStop, match="away from the contact"):
+        pipe.set_joint_target(down)  # into the surface: refused
+    pipe.set_joint_target(up)
+    v_rec = pipe.cfg.safety.recovery_speed_scale * np.asarray(pipe.cfg.smoother.v_max_rad_s)
+    n_rec = 0
+    for _ in range(3000):
+        out = loop.tick(contact())
+        assert not out.verdict.protective_stop, out.verdict
+        if out.verdict.recovery:
+            n_rec += 1
+            assert np.all(np.abs(out.dq_cmd_rad_s) <= v_rec * (1 + 1e-6))
+    assert n_rec > 10, "the retreat ran in RECOVERY first"
+    assert not pipe.safety.recovery and out.verdict.ok and not out.verdict.recovery  # back to NORMAL
+    assert pipe.smoother.speed_scale == 1.0
+    np.testing.assert_allclose(loop.q, up, atol=1e-6)
+
+
+def test_force_rising_during_recovery_trips_again_and_cartesian_commands_wait(pipe, ur10) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+
+    def push(fz: float) -> np.ndarray:
+        return _ft_reading_for_force_at_flange(ur10, loop.q, np.array([0.0, 0.0, fz]))
+
+    assert loop.tick(push(150.0)).verdict.protective_stop
+    assert pipe.reset_safety() and pipe.safety.recovery
+    with pytest.raises(SafetyStop, match="recovery"):
+        pipe.set_pose_offset(np.array([0.0, 0.0, -0.01, 0.0, 0.0, 0.0]))
+    with pytest.raises(SafetyStop, match="recovery"):
+        pipe.set_target_pose(ur10.fk(loop.q, "flange"))
+    assert loop.tick(push(149.0)).verdict.recovery
+    for _ in range(3):  # pressed harder: 250 N against a best of 149 N since the reset
+        out = loop.tick(push(250.0))
+    assert out.verdict.protective_stop and "rose during recovery" in out.verdict.reason
+    assert pipe.safety.latched and not pipe.safety.recovery
 
 
 def test_ik_failure_holds_last_good_target(ur10) -> None:

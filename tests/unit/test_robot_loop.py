@@ -102,7 +102,7 @@ def test_emergency_stop_latches_refuses_motion_and_resets() -> None:
 
 
 def test_force_limit_trips_and_reset_is_refused_while_the_force_persists() -> None:
-    loop, sink = make_loop(force_limit_n=20.0)
+    loop, sink = make_loop(force_limit_n=20.0, recovery_enabled=False)  # the plain latch
     run(loop, 2)
     loop.hw.devices.ft.wrench = np.array([0.0, 0.0, 35.0, 0.0, 0.0, 0.0])  # a push of 35 N
     run(loop, 2)
@@ -121,6 +121,49 @@ def test_force_limit_trips_and_reset_is_refused_while_the_force_persists() -> No
     run(loop, 2)
     assert not sink.states[-1].protective_stop
     assert loop.counters.protective_stops == 1
+    loop.shutdown()
+
+
+def test_reset_while_the_force_persists_enters_recovery_on_the_wire() -> None:
+    loop, sink = make_loop(force_limit_n=20.0)
+    run(loop, 2)
+    ft = loop.hw.devices.ft
+    ft.wrench = np.array([0.0, 0.0, 35.0, 0.0, 0.0, 0.0])  # the contact pushes along sensor +z
+    run(loop, 2)
+    assert sink.states[-1].protective_stop
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=3))
+    run(loop, 2)
+    st = sink.states[-1]
+    assert not st.protective_stop and st.safety_mode == SafetyMode.RECOVERY  # UR safety mode 4
+    ack = sink.acks[-1]
+    assert ack.accepted and ack.command_seq == 3 and "RECOVERY" in ack.reason
+    assert sink.safeties[-1].safety_mode == SafetyMode.RECOVERY and not sink.safeties[-1].latched
+    # a joint move that pushes the sensor further into the contact is refused, one backing off accepted
+    kin = loop.hw.kinematics
+    q = st.q_rad
+    R = kin.fk(q, "ft_sensor")[:3, :3]
+    J = kin.jacobian(q, "ft_sensor")
+    away = q + np.linalg.solve(J, np.r_[R @ np.array([0.0, 0.0, 0.01]), 0.0, 0.0, 0.0])
+    into = q + np.linalg.solve(J, np.r_[R @ np.array([0.0, 0.0, -0.01]), 0.0, 0.0, 0.0])
+    loop.submit("cmd/move_joint", m.MoveJoint(into, seq=4))
+    run(loop, 1)
+    assert not sink.acks[-1].accepted and "away from the contact" in sink.acks[-1].reason
+    loop.submit("cmd/move_joint", m.MoveJoint(away, seq=5))
+    run(loop, 1)
+    assert sink.acks[-1].accepted and sink.acks[-1].command_seq == 5
+    run(loop, 20)
+    assert sink.states[-1].safety_mode == SafetyMode.RECOVERY
+    ft.wrench = np.array([0.0, 0.0, 60.0, 0.0, 0.0, 0.0])  # rises further: stopped again
+    run(loop, 4)
+    assert sink.states[-1].protective_stop and loop.counters.protective_stops == 2
+    assert "rose during recovery" in sink.safeties[-1].reason
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop())
+    run(loop, 2)
+    assert sink.states[-1].safety_mode == SafetyMode.RECOVERY
+    ft.wrench = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])  # out of contact: NORMAL by itself
+    run(loop, 2)
+    assert sink.states[-1].safety_mode == SafetyMode.NORMAL and not sink.states[-1].protective_stop
+    assert any(e.event and "recovery complete" in e.reason for e in sink.safeties)
     loop.shutdown()
 
 

@@ -1,4 +1,4 @@
-"""Safety supervisor: every rule trips, latching and reset semantics, watchdog, validation."""
+"""Safety supervisor: every rule trips, latching and reset semantics, recovery, watchdog, validation."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-from pdlor.control.safety import SafetyConfig, SafetySupervisor
+
+from pdlor.control.safety import OK, SafetyConfig, SafetySupervisor
 from pdlor.drivers.base import ArmState, SafetyMode
 from pdlor.errors import ConfigError, LimitViolation
 from pdlor.geometry import Pose
@@ -36,7 +37,8 @@ def test_nominal_state_is_ok(sup: SafetySupervisor) -> None:
     (np.array([0, 0, 0, 0.8, 0.7, 0.0]), "torque"),  # norm 1.06 N*m > 1 N*m
     (np.array([np.nan, 0, 0, 0, 0, 0]), "wrench"),
 ])
-def test_wrench_limits_latch_until_reset_and_cause_gone(sup, wrench, word) -> None:
+def test_wrench_limits_latch_until_reset_and_cause_gone(ur10, wrench, word) -> None:
+    sup = SafetySupervisor(SafetyConfig(recovery_enabled=False), ur10)  # the plain latch
     v = sup.check(_state(), wrench, 0.0)
     assert not v.ok and v.protective_stop and v.decelerate and word in v.reason
     assert sup.latched
@@ -44,7 +46,125 @@ def test_wrench_limits_latch_until_reset_and_cause_gone(sup, wrench, word) -> No
     assert sup.check(_state(), ZERO_W, 0.01).protective_stop  # latched although fine now
     assert sup.reason is not None and word in sup.reason
     assert sup.reset() is True
-    assert sup.check(_state(), ZERO_W, 0.02).ok
+    assert sup.check(_state(), ZERO_W, 0.02).ok and not sup.recovery
+
+
+def test_non_finite_wrench_is_never_recovered(sup) -> None:
+    sup.check(_state(), np.array([np.nan, 0, 0, 0, 0, 0]), 0.0)
+    assert sup.reset() is False and sup.latched and not sup.recovery
+
+
+@pytest.mark.parametrize("wrench", [np.array([80.0, 70.0, 0, 0, 0, 0]), np.array([0, 0, 0, 0.8, 0.7, 0.0])])
+def test_reset_while_the_wrench_persists_enters_recovery(sup, wrench) -> None:
+    wrench = 1.5 * wrench  # 159 N or 1.59 N*m
+    assert sup.check(_state(), wrench, 0.0).protective_stop
+    assert sup.reset() is True and sup.recovery and not sup.latched
+    v = sup.check(_state(), wrench, 0.01)  # same wrench: motion allowed, at reduced speed
+    assert v.ok and v.recovery and not v.decelerate and not v.protective_stop
+    assert v.reason.startswith("recovery:") and sup.reason.startswith("recovery:")
+    v = sup.check(_state(), 0.9 * wrench, 0.02)  # less: still recovering (the best level drops)
+    assert v.recovery and not sup.latched
+    v = sup.check(_state(), 0.91 * wrench, 0.03)  # back up by less than the margin: tolerated
+    assert v.recovery, v
+    for k in range(5):  # rises further (judged on a ~3-tick average): latched again
+        v = sup.check(_state(), 1.6 * wrench, 0.04 + 0.002 * k)
+        if v.protective_stop:
+            break
+    assert k <= 2 and v.protective_stop and sup.latched and not sup.recovery and "rose during recovery" in v.reason
+    assert sup.reset() is True and sup.recovery  # and may be recovered from again
+    v = sup.check(_state(), 0.5 * wrench, 0.06)  # under the limit: NORMAL by itself
+    assert v == OK and not sup.recovery and not sup.latched
+
+
+def test_force_recovery_turns_into_torque_recovery_and_other_rules_still_trip(sup) -> None:
+    sup.check(_state(), np.array([0, 0, 120.0, 2.0, 0, 0]), 0.0)  # force (checked first) and torque
+    assert sup.reset() and sup.recovery
+    v = sup.check(_state(), np.array([0, 0, 60.0, 1.5, 0, 0]), 0.01)  # force fine, torque still over
+    assert v.recovery and not sup.latched
+    dq = np.zeros(6)
+    dq[0] = 2.2  # any other violation latches at once
+    v = sup.check(_state(dq=dq), np.array([0, 0, 60.0, 1.5, 0, 0]), 0.02)
+    assert v.protective_stop and "speed" in v.reason and not sup.recovery
+
+
+def test_estop_and_robot_stop_are_not_recovered(sup) -> None:
+    sup.check(_state(mode=SafetyMode.PROTECTIVE_STOP), ZERO_W, 0.0)
+    assert sup.reset() is False
+    sup.check(_state(), ZERO_W, 0.0)
+    assert sup.reset() is True and not sup.recovery
+    sup.check(_state(), np.array([0, 0, 150.0, 0, 0, 0]), 0.0)
+    assert sup.reset(allow_recovery=False) is False and sup.latched  # e.g. an episode reset
+
+
+def _move_ft_along(ur10, q, d_b, rot_b=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Joint target that moves the ft_sensor origin by d_b and turns it by rot_b (base, small)."""
+    J = ur10.jacobian(q, "ft_sensor")
+    return q + np.linalg.solve(J, np.concatenate([d_b, rot_b]))
+
+
+def test_recovery_accepts_only_targets_that_back_away_from_the_contact(sup, ur10) -> None:
+    R = ur10.fk(Q0, "ft_sensor")[:3, :3]
+    f_b = np.array([0.0, 0.0, 150.0])  # the contact pushes the tool up (+z base): it touches from below
+    w_ft = np.concatenate([R.T @ f_b, np.zeros(3)])
+    assert sup.recovery_violation(Q0 + 0.1) is None  # not in recovery: nothing to judge
+    sup.check(_state(), w_ft, 0.0)
+    assert sup.reset() and sup.recovery
+    up = _move_ft_along(ur10, Q0, np.array([0.0, 0.0, 0.005]))
+    down = _move_ft_along(ur10, Q0, np.array([0.0, 0.0, -0.005]))
+    sideways = _move_ft_along(ur10, Q0, np.array([0.005, 0.0, 0.0]))
+    slanted = _move_ft_along(ur10, Q0, np.array([0.002, 0.0, 0.005]))  # 22 deg off the force
+    assert sup.recovery_violation(up) is None
+    assert sup.recovery_violation(slanted) is None
+    assert "toward" in sup.recovery_violation(down) or "away" in sup.recovery_violation(down)
+    assert sup.recovery_violation(sideways) is not None
+    assert sup.recovery_violation(Q0) is not None  # standing still does not recover
+    # a torque about base x: turning along it is accepted, against it refused
+    sup2 = SafetySupervisor(SafetyConfig(), ur10)
+    t_b = np.array([2.0, 0.0, 0.0])
+    sup2.check(_state(), np.concatenate([np.zeros(3), R.T @ t_b]), 0.0)
+    assert sup2.reset() and sup2.recovery
+    assert sup2.recovery_violation(_move_ft_along(ur10, Q0, np.zeros(3), np.array([0.01, 0, 0]))) is None
+    assert sup2.recovery_violation(_move_ft_along(ur10, Q0, np.zeros(3), np.array([-0.01, 0, 0]))) is not None
+
+
+def test_joint_limit_recovery(ur10) -> None:
+    hi = np.full(6, 2 * np.pi)
+    hi[5] = 0.5
+    sup = SafetySupervisor(SafetyConfig(q_max_rad=tuple(hi)), ur10)
+    q = Q0.copy()
+    q[5] = 0.6  # 0.1 rad beyond
+    assert sup.check(_state(q=q), ZERO_W, 0.0).protective_stop
+    assert sup.reset() and sup.recovery
+    back, further = q.copy(), q.copy()
+    back[5], further[5] = 0.4, 0.65
+    assert sup.recovery_violation(back) is None
+    assert sup.recovery_violation(further) is not None
+    # commands on the way back may still be beyond the limit, never further beyond it
+    q_cmd = q.copy()
+    q_cmd[5] = 0.599
+    assert sup.joint_command_violation(q_cmd, q, 0.002, workspace=False) is None
+    assert sup.joint_command_violation(further, q, 10.0, workspace=False) is not None
+    q2 = q.copy()
+    q2[5] = 0.55
+    assert sup.check(_state(q=q2), ZERO_W, 0.01).recovery
+    q2[5] = 0.56  # 10 mrad back out: over the 2 mrad margin
+    assert sup.check(_state(q=q2), ZERO_W, 0.02).protective_stop
+    assert sup.reset() and sup.recovery
+    assert sup.check(_state(q=back), ZERO_W, 0.03) == OK and not sup.recovery
+
+
+def test_workspace_recovery(ur10) -> None:
+    p = ur10.fk(Q0, "flange")[:3, 3]
+    cfg = SafetyConfig(workspace_min_b_m=(-1.3, -1.3, -0.1), workspace_max_b_m=(1.3, 1.3, p[2] - 0.01))
+    sup = SafetySupervisor(cfg, ur10)
+    assert sup.check(_state(), ZERO_W, 0.0).protective_stop
+    assert sup.reset() and sup.recovery
+    J = ur10.jacobian(Q0, "flange")
+    down = Q0 + np.linalg.solve(J, np.array([0, 0, -0.02, 0, 0, 0]))
+    up = Q0 + np.linalg.solve(J, np.array([0, 0, 0.02, 0, 0, 0]))
+    assert sup.recovery_violation(down) is None
+    assert "workspace box" in sup.recovery_violation(up)
+    assert sup.check(_state(q=down), ZERO_W, 0.01) == OK and not sup.recovery
 
 
 def test_just_under_limits_is_ok(sup) -> None:
@@ -56,9 +176,9 @@ def test_joint_position_and_speed_limits(sup) -> None:
     q[5] = 2 * np.pi + 0.01
     v = sup.check(_state(q=q), ZERO_W, 0.0)
     assert v.protective_stop and "joint 5" in v.reason
-    assert sup.reset() is False
+    assert sup.reset(allow_recovery=False) is False
     sup.check(_state(), ZERO_W, 0.0)
-    assert sup.reset() is True
+    assert sup.reset() is True and not sup.recovery
     dq = np.zeros(6)
     dq[0] = 2.2  # > 120 deg/s
     v = sup.check(_state(dq=dq), ZERO_W, 0.0)
