@@ -405,6 +405,10 @@ class Daemon:
         }
         if hw is not None:
             out["hardware_info"] = hw.info
+            if hw.kind in ("real", "hil"):
+                from pdlor.hardware import live_counters
+
+                out["hardware_counters"] = live_counters(hw.devices)
             cam = hw.devices.camera
             if cam is not None:
                 K = cam.intrinsics

@@ -117,9 +117,11 @@ class PolledForceTorque(ForceTorqueSensor):
     to the wrapped driver; while INACTIVE, :meth:`read` polls synchronously."""
 
     def __init__(self, inner: ForceTorqueSensor, rate_hz: float = 500.0, max_stale_s: float = 0.05,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, startup_timeout_s: float = 1.0) -> None:
         super().__init__(inner.name)
         self.inner = inner
+        self.startup_timeout_s = float(startup_timeout_s)
+        """activate(): keep polling this long for the first sample (s)."""
         self.period_s = 1.0 / float(rate_hz)
         self.max_stale_s = float(max_stale_s)
         self._clock = clock
@@ -137,7 +139,17 @@ class PolledForceTorque(ForceTorqueSensor):
 
     def _on_activate(self) -> None:
         self.inner.activate()
-        self._latest = (self.inner.read(), self._clock())  # seeded: read() has a sample at once
+        # Seed the first sample (read() then has one at once); a single late answer at start-up
+        # is retried for up to startup_timeout_s like the poller would.
+        deadline = self._clock() + self.startup_timeout_s
+        while True:
+            try:
+                self._latest = (self.inner.read(), self._clock())
+                break
+            except DeviceTimeoutError:
+                self.timeouts += 1
+                if self._clock() > deadline:
+                    raise
         self._error = None
         self._stop.clear()
         self._thread = threading.Thread(target=self._poll, name=f"{self.name}-poll", daemon=True)
@@ -192,6 +204,24 @@ class PolledForceTorque(ForceTorqueSensor):
 
     def zero(self) -> None:
         self.inner.zero()
+
+
+def live_counters(devs: DeviceSet) -> dict[str, Any]:
+    """Driver counters for the daemon's info reply (F/T polls and timeouts, camera drops)."""
+    out: dict[str, Any] = {}
+    ft = devs.ft
+    if isinstance(ft, PolledForceTorque):
+        out["ft_polls"] = ft.polls
+        out["ft_poll_timeouts"] = ft.timeouts
+        ft = ft.inner
+    for name in ("frames_unknown_id", "frames_wrong_length", "frames_unexpected", "status_warnings"):
+        if hasattr(ft, name):
+            out[f"ft_{name}"] = getattr(ft, name)
+    cam = devs.camera
+    for name in ("frames_dropped", "framesets_incomplete"):
+        if cam is not None and hasattr(cam, name):
+            out[f"camera_{name}"] = getattr(cam, name)
+    return out
 
 
 # ============================================================================ simulator child

@@ -308,3 +308,29 @@ def test_lockstep_is_refused_on_real_hardware() -> None:
     r = subprocess.run([sys.executable, "-m", "pdlor.cli", "daemon", "--hardware", "hil", "--clock", "lockstep"],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "lockstep needs sim or fake" in r.stderr
+
+
+def test_hil_spawn_starts_and_stops_the_simulator(tmp_path: Path) -> None:
+    """``--hil-spawn``: the daemon runs ``pdlor sim robot`` as its child and stops it on exit."""
+    cfg = tmp_path / "hil.toml"
+    cfg.write_text("[hardware]\nft_max_stale_s = 0.5\n")
+    d_ep = f"tcp/127.0.0.1:{_free_port()}"
+    host = _random_loopback_host()
+    d = _start([sys.executable, "-m", "pdlor.cli", "daemon", "--hardware", "hil", "--hil-spawn", "--no-camera",
+                "--robot-id", "hilspawn", "--listen", d_ep, "--ur-host", host, "--hil-endpoint",
+                f"tcp/127.0.0.1:{_free_port()}", "--config", str(cfg)], tmp_path / "daemon.log")
+    try:
+        from pdlor.client import RobotClient
+
+        with RobotClient.connect("hilspawn", [d_ep], timeout_s=10.0) as c:
+            hil = c.info()["hardware_info"]["hil"]
+            st = c.wait_state()
+            c.move_joint(st.q_rad + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.1]), wait=True, timeout_s=20.0)
+        assert hil["spawned"] is True
+        child = hil["sim_pid"]
+        os.kill(child, 0)  # the simulator runs as the daemon's child
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.log()[-3000:]
+    with pytest.raises(ProcessLookupError):
+        os.kill(child, 0)
