@@ -1,6 +1,6 @@
 """Policy steps per second of pdlor/ToolAssembly-v0 in-process (one process, one core).
 
-python bench/bench_env.py [--episodes 3] [--repeats 3] [--pegs 1,3]
+python bench/bench_env.py [--episodes 3] [--repeats 3] [--pegs 1,3] [--legacy] [--workloads ...]
 Prints, per task and peg count, the median over ``--repeats`` runs of: policy steps/s (20 ms
 policy steps), simulated seconds per wall second, and the p50/p99 wall time of one policy step.
 Three workloads: a fixed mid stiffness action under the default 2 mm / 2 deg hand-off error
@@ -17,14 +17,20 @@ import time
 
 import numpy as np
 
+LEGACY = {"time_step_s": 0.0005, "solver_iterations": 50, "solver_residual_threshold_m_s": 0.0,
+          "hole_polygon_sides": 32}
+"""The contact-cell settings before the speed work (--legacy), for a same-machine comparison."""
 
-def run(task: str, episodes: int, one_peg: bool, workload: str) -> dict:
+
+def run(task: str, episodes: int, one_peg: bool, workload: str, legacy: bool = False) -> dict:
     from pdlor.learning.envs.tool_assembly import ToolAssemblyEnv
     from pdlor.learning.reference_policies import ContactSpiralPolicy
 
     kw = {}
     if workload == "free":
         kw = {"handoff_position_error_m": 0.0, "handoff_orientation_error_rad": 0.0}
+    if legacy:
+        kw.update(LEGACY)
     env = ToolAssemblyEnv(task=task, one_peg=one_peg, **kw)
     fixed = np.full(6, 0.5, np.float32)
     spiral = ContactSpiralPolicy()
@@ -51,12 +57,15 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--pegs", default="1,3")
+    p.add_argument("--legacy", action="store_true",
+                   help="0.5 ms / 50 iterations / no residual stop / 32-gon holes (old defaults)")
+    p.add_argument("--workloads", default="fixed,spiral,free")
     a = p.parse_args()
     labels = {"fixed": "fixed 0.5, 2mm/2deg", "spiral": "spiral, 2mm/2deg", "free": "fixed 0.5, no error"}
     for pegs in [int(v) for v in a.pegs.split(",")]:
         for task in ("single-tool", "multi-tool"):
-            for workload in ("fixed", "spiral", "free"):
-                rs = [run(task, a.episodes, pegs == 1, workload) for _ in range(a.repeats)]
+            for workload in a.workloads.split(","):
+                rs = [run(task, a.episodes, pegs == 1, workload, a.legacy) for _ in range(a.repeats)]
                 sps = [r["policy_steps_per_s"] for r in rs]
                 med = rs[int(np.argsort(sps)[len(sps) // 2])]
                 print(f"{task:11s} pegs={pegs} {labels[workload]:20s} steps={med['steps']:4d} "

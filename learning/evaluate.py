@@ -21,9 +21,16 @@ def evaluate(task: str, policy_name: str, episodes: int, seed: int, **env_kwargs
     import gymnasium as gym
 
     import pdlor.learning  # noqa: F401  (registers the env)
+    from pdlor.learning.envs.tool_assembly import ToolAssemblyConfig
     from pdlor.learning.reference_policies import make_policy
 
-    env = gym.make("pdlor/ToolAssembly-v0", task=task, **env_kwargs)
+    make_kw: dict = {}
+    if "max_episode_steps" in env_kwargs:
+        # gym.make keeps that name for its TimeLimit wrapper: give the env its own copy too
+        n = int(env_kwargs.pop("max_episode_steps"))
+        env_kwargs["config"] = ToolAssemblyConfig(max_episode_steps=n)
+        make_kw["max_episode_steps"] = n
+    env = gym.make("pdlor/ToolAssembly-v0", task=task, **make_kw, **env_kwargs)
     policy = make_policy(policy_name)
     stats = []
     t0 = time.perf_counter()
