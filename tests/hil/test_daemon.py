@@ -181,7 +181,10 @@ def test_watchdog_stops_the_arm_when_the_streaming_client_is_killed(rt_daemon) -
                              stdout=subprocess.PIPE, text=True)
         try:
             assert p.stdout is not None and "streaming" in p.stdout.readline()
-            obs.wait_until(lambda s: abs(s.dq_rad_s[0]) > 0.2, 10.0)
+            # kill at cruise speed (0.4 rad/s), so the arm was moving fast during the whole
+            # window before the last command that the assertion below looks at
+            obs.wait_until(lambda s: abs(s.dq_rad_s[0]) > 0.35, 10.0)
+            time.sleep(0.1)
             n_ev = len(obs.safety_events())
             p.send_signal(signal.SIGKILL)
             p.wait(5)
