@@ -134,9 +134,11 @@ class UR10Kinematics:
     tool: ToolGeometry = field(default_factory=ToolGeometry)
 
     def __post_init__(self) -> None:
+        import eigenpy
         import pinocchio as pin
 
         self._pin = pin
+        self._llt = eigenpy.LLT
         model = pin.buildModelFromUrdf(str(urdf_path()))
         tool0 = model.getFrameId("tool0")
         parent_joint = model.frames[tool0].parentJoint
@@ -159,6 +161,9 @@ class UR10Kinematics:
         self.dq_max_rad_s = np.array(model.velocityLimit)
         pin.framesForwardKinematics(model, self.data, np.zeros(6))
         self._oMbase_inv = self.data.oMf[self._base_id].inverse()
+        self._oMbase = self.data.oMf[self._base_id].copy()
+        if model.nq != 6 or model.nv != 6:
+            raise ConfigError(f"expected a 6-joint revolute arm, got nq={model.nq} nv={model.nv}")
         xyz, rpy = self.tool.camera_pose_b
         self.T_base_camera = _xyz_rpy_matrix(xyz, rpy)
 
@@ -223,24 +228,29 @@ class UR10Kinematics:
         T = np.asarray(T_base_target, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             return IkResult(np.asarray(q0_rad, float).copy(), False, 0, np.inf, np.inf, "target not a finite 4x4")
-        oMbase = self._oMbase_inv.inverse()
-        oMdes = oMbase * pin.SE3(T[:3, :3], T[:3, 3])
-        q = np.clip(np.asarray(q0_rad, dtype=np.float64).copy(), self.q_min_rad, self.q_max_rad)
+        oMdes = self._oMbase * pin.SE3(T[:3, :3], T[:3, 3])
+        q = np.minimum(np.maximum(np.asarray(q0_rad, dtype=np.float64), self.q_min_rad), self.q_max_rad)
         model, data = self.model, self.data
+        tol_m2, tol_rad2 = tol_m * tol_m, tol_rad * tol_rad
+        damp_eye = damping * np.eye(6)
+        local = pin.ReferenceFrame.LOCAL
         err = np.full(6, np.inf)
         for it in range(1, max_iter + 1):
-            pin.forwardKinematics(model, data, q)
+            # one pass computes the placements and the joint Jacobians at q
+            pin.computeJointJacobians(model, data, q)
             oMf = pin.updateFramePlacement(model, data, fid)
             iMd = oMf.actInv(oMdes)
             err = pin.log6(iMd).vector  # in the local frame
-            if np.linalg.norm(err[:3]) < tol_m and np.linalg.norm(err[3:]) < tol_rad:
-                return IkResult(q, True, it, float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:])))
-            J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
+            e_lin, e_ang = err[:3], err[3:]
+            if e_lin @ e_lin < tol_m2 and e_ang @ e_ang < tol_rad2:
+                return IkResult(q, True, it, float(np.sqrt(e_lin @ e_lin)), float(np.sqrt(e_ang @ e_ang)))
+            J = pin.getFrameJacobian(model, data, fid, local)
             J = -pin.Jlog6(iMd.inverse()) @ J
-            v = -J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
-            n = np.linalg.norm(v)
+            v = -J.T @ self._llt(J @ J.T + damp_eye).solve(err)  # SPD: Cholesky
+            n = float(np.sqrt(v @ v))
             if n > max_step_rad:
                 v *= max_step_rad / n
-            q = np.clip(pin.integrate(model, q, v), self.q_min_rad, self.q_max_rad)
+            # all six UR10 joints are revolute with limits: integrate(q, v) == q + v
+            q = np.minimum(np.maximum(q + v, self.q_min_rad), self.q_max_rad)
         return IkResult(q, False, max_iter, float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:])),
                         f"not converged after {max_iter} iterations (unreachable, at a joint limit or singular)")
