@@ -50,7 +50,9 @@ from pdlor.clock import SteppedClock
 from pdlor.errors import ConfigError, LimitViolation, NotConnectedError
 from pdlor.geometry import matrix_to_quat, quat_to_matrix
 from pdlor.kinematics import JOINT_NAMES, ToolGeometry, UR10Kinematics, resolved_urdf_path
+from pdlor.sim_hardware.contact_cell import ContactCellConfig
 from pdlor.sim_hardware.meshes import Mesh, cylinder, flange_with_holes, write_obj
+from pdlor.sim_hardware.tool_geometry import PegHoleGeometry
 
 if TYPE_CHECKING:
     from pdlor.drivers.base import DeviceSet
@@ -193,6 +195,15 @@ class SimWorldConfig:
     """Seed of the noise generators (depth, F/T)."""
     tool_geometry: ToolGeometry = field(default_factory=ToolGeometry)
     """Tool geometry shared with the kinematics (F/T offset, flange offset, pegs, camera pose)."""
+    contact_cell: bool = False
+    """Host the millimetre contact cell (:class:`~pdlor.sim_hardware.contact_cell.ContactCell`)
+    as the world's contact model: one cell tool per entry of ``tools``, aligned with the tool
+    flanges' holes; the F/T sensor then reads the cell's contact wrench (coarse tool contacts
+    off). Each :meth:`SimWorld.reset` rebuilds the cell's world (episodes stay independent)."""
+    contact_cell_config: ContactCellConfig = field(default_factory=ContactCellConfig)
+    """Physics and drive of the hosted contact cell (``contact_cell = true`` only)."""
+    contact_cell_geometry: PegHoleGeometry = field(default_factory=PegHoleGeometry)
+    """Peg/hole geometry of the hosted contact cell (Table 2; ``polygon_sides``, ``chamfer_m``)."""
 
     def __post_init__(self) -> None:
         if not (0.0 < self.physics_dt_s <= 0.01):
@@ -209,6 +220,9 @@ class SimWorldConfig:
             raise ConfigError("tool_flange_thickness_m must exceed hole_depth_m")
         if self.hole_diameter_m <= self.peg_diameter_m:
             raise ConfigError("hole_diameter_m must exceed peg_diameter_m")
+        if self.contact_cell and any(abs(a) > 1e-12 for a in self.rack_pose_b[1][:2]):
+            raise ConfigError("contact_cell needs a level rack (rack_pose_b roll and pitch 0): the "
+                              "cell's gravity acts along its own -z")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -355,16 +369,34 @@ class SimWorld:
         self._ft: SimForceTorque | None = None
         self._camera: SimCamera | None = None
         self._q_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.hosted_contact_cell = None
+        """The contact cell this world built (``config.contact_cell``), else None."""
 
         self.cid = pb.connect(pb.DIRECT)
         if self.cid < 0:
             raise NotConnectedError("pybullet: cannot open a DIRECT physics client")
         try:
             self._build()
+            if cfg.contact_cell:
+                self.hosted_contact_cell = self._make_contact_cell()
+                self.set_contact_model(self.hosted_contact_cell)
         except Exception:
             pb.disconnect(self.cid)
             self._closed = True
             raise
+
+    def _make_contact_cell(self):  # noqa: ANN202 - ContactCell (lazy import)
+        """The hosted contact cell: its frame is the rack frame raised to the tool faces (z up),
+        so cell tool i (z up, holes at the mirror of the pegs) is the world's tool flange i
+        (z down) composed with Rx(pi), the holes coincide."""
+        from pdlor.sim_hardware.contact_cell import ContactCell, ToolSpec
+
+        cfg = self.config
+        T_base_cell = self.T_base_rack.copy()
+        T_base_cell[:3, 3] += T_base_cell[:3, 2] * cfg.tool_flange_thickness_m
+        tools = [ToolSpec((tp.x_m, tp.y_m, 0.0), tp.yaw_rad, cfg.contact_cell_geometry) for tp in cfg.tools]
+        return ContactCell(tools=tools, config=cfg.contact_cell_config, tool_geometry=cfg.tool_geometry,
+                           T_base_cell=T_base_cell)
 
     # ------------------------------------------------------------------ construction
 
@@ -533,6 +565,8 @@ class SimWorld:
                 if d is not None:
                     d.shutdown()
             self._closed = True
+            if self.hosted_contact_cell is not None:
+                self.hosted_contact_cell.close()
             try:
                 pb.disconnect(self.cid)
             except pb.error:
@@ -590,6 +624,9 @@ class SimWorld:
                 self.set_tool_pose(i, self.T_base_rack @ self._T_rack_tool0[i])
             self._q_cache = None
             self._contact_wrench_ft = np.zeros(6)
+            cell = self.hosted_contact_cell
+            if cell is not None and self._contact_model is cell:
+                cell.restore_initial_state()  # fresh Bullet caches: an episode must not depend on the last
             if self._contact_model is not None and hasattr(self._contact_model, "reset"):
                 self._contact_model.reset()
             if self._arm is not None:

@@ -1,0 +1,103 @@
+"""SimWorld hosting the millimetre contact cell (``SimWorldConfig.contact_cell``): the F/T sensor
+of the UR10 world reads the cell's contact wrench, and the cell's holes coincide with the world's
+tool flanges (the arm drives the cell's flange)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pdlor.drivers.base import Lifecycle
+from pdlor.errors import ConfigError
+from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld, SimWorldConfig
+
+TOOL = 1  # the middle tool flange (home is above it)
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = SimWorld(SimWorldConfig(contact_cell=True))
+    yield w
+    w.close()
+
+
+def _payload_mass(cfg: SimWorldConfig) -> float:
+    return cfg.ft_body_mass_kg + cfg.flange_mass_kg + len(cfg.tool_geometry.peg_positions_m) * cfg.peg_mass_kg
+
+
+def _q_for_flange(w: SimWorld, T_base_flange: np.ndarray) -> np.ndarray:
+    res = w.kinematics.ik(T_base_flange, np.asarray(w.config.q_home_rad), "flange")
+    assert res.success, res.message
+    return res.q_rad
+
+
+def _start(w: SimWorld, lateral_m: float, height_m: float) -> np.ndarray:
+    """Flange pose with the peg tips ``height_m`` above the tool face, shifted ``lateral_m`` along
+    the tool's x (T_base_flange)."""
+    T = w.object_poses_b()[f"tool_flange{TOOL}"].copy()  # mated flange pose (z down, into the holes)
+    T[:3, 3] -= T[:3, 2] * (w.config.tool_geometry.peg_length_m + height_m)
+    T[:3, 3] += T[:3, 0] * lateral_m
+    return T
+
+
+def _drive_down(w: SimWorld, T0: np.ndarray, depth_m: float, speed_m_s: float = 0.01, hold_s: float = 0.1) -> None:
+    """Servo the arm so that the flange descends ``depth_m`` along its z (2 ms servo period)."""
+    arm = w.devices().arm
+    if arm.lifecycle is not Lifecycle.ACTIVE:
+        arm.activate()
+    q = np.asarray(w.joint_state()[0])
+    n = int(round(depth_m / (speed_m_s * 0.002)))
+    for k in range(1, n + int(hold_s / 0.002) + 1):
+        T = T0.copy()
+        T[:3, 3] += T0[:3, 2] * depth_m * min(1.0, k / n)
+        q = w.kinematics.ik(T, q, "flange").q_rad
+        arm.servo_joint(q)
+        w.step(2)
+
+
+def test_config_flag_builds_an_aligned_cell_and_rejects_a_tilted_rack(world):
+    cell = world.hosted_contact_cell
+    assert cell is not None and world.contact_model is cell
+    poses = world.object_poses_b()
+    for i in range(len(world.config.tools)):
+        # the cell's mated flange pose of tool i is the world's tool flange frame (z down)
+        assert np.allclose(cell.goal_flange_pose_b(i), poses[f"tool_flange{i}"], atol=1e-9)
+    with pytest.raises(ConfigError, match="level rack"):
+        SimWorldConfig(contact_cell=True, rack_pose_b=((0.45, 0.25, 0.10), (0.05, 0.0, 0.0)))
+    assert SimWorldConfig().contact_cell is False
+
+
+def test_static_reading_is_the_payload_and_pressing_on_the_face_gives_contact_force(world):
+    w = world
+    T0 = _start(w, lateral_m=0.004, height_m=0.001)  # pegs 4 mm beside the holes: they land on the face
+    w.reset(_q_for_flange(w, T0))
+    w.step(100)
+    ft = w.ft_raw_ft()
+    m = _payload_mass(w.config)
+    assert np.linalg.norm(ft[:3]) == pytest.approx(m * GRAVITY_M_S2, rel=0.02)
+    assert np.linalg.norm(w._contact_wrench_ft[:3]) < 0.05  # no contact yet
+    # the cell's flange sits where the arm's flange is
+    assert np.linalg.norm(w.hosted_contact_cell.flange_pose_b()[:3, 3] - T0[:3, 3]) < 2e-5
+    # press 0.3 mm into the face (the arm goes there; the cell's flange is blocked by the face)
+    _drive_down(w, T0, 0.0013)
+    c = w._contact_wrench_ft
+    f = np.linalg.norm(c[:3])
+    assert f > 5.0, c  # drive spring 2e5 N/m x ~0.3 mm, minus the arm's sag
+    assert abs(c[2]) > 0.9 * f  # along the flange axis
+    depths = w.hosted_contact_cell.peg_depths_m(TOOL)
+    assert np.all(depths < 5e-5)  # blocked on the face
+    # reset: back home, no contact, the cell rebuilt
+    w.reset()
+    w.step(20)
+    assert np.linalg.norm(w._contact_wrench_ft[:3]) < 0.05
+
+
+def test_aligned_pegs_enter_the_holes_when_the_arm_drives_them(world):
+    w = world
+    T0 = _start(w, lateral_m=0.0, height_m=0.001)
+    w.reset(_q_for_flange(w, T0))
+    w.step(20)
+    _drive_down(w, T0, 0.009)
+    depths = w.hosted_contact_cell.peg_depths_m(TOOL)
+    assert np.all(depths > 0.007), depths  # 8 mm commanded below the face
+    assert np.linalg.norm(w._contact_wrench_ft[:3]) < 20.0
