@@ -28,10 +28,13 @@ def main() -> None:
     p.add_argument("--rate-hz", type=float, default=500.0)
     p.add_argument("--camera", action="store_true", help="render camera frames (camera node process)")
     p.add_argument("--mode", choices=["admittance", "position"], default="admittance")
+    p.add_argument("--rt-priority", type=int, default=0,
+                   help="daemon --rt-priority (SCHED_FIFO for its loop thread; needs root)")
     a = p.parse_args()
     n = int(a.duration_s * a.rate_hz * 1.2) + 1000
     cfg = f"[daemon]\nstats_window = {n}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
-    args = ["--hardware", "sim", "--clock", "realtime", "--rate-hz", str(a.rate_hz)]
+    args = ["--hardware", "sim", "--clock", "realtime", "--rate-hz", str(a.rate_hz),
+            "--rt-priority", str(a.rt_priority)]
     if not a.camera:
         args.append("--no-camera")
     with Daemon(*args, config_text=cfg) as d, RobotClient.connect(d.robot_id, [d.endpoint]) as c:

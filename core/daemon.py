@@ -81,6 +81,10 @@ class DaemonConfig:
     after every tick (``tick``, slower). Realtime always publishes every tick."""
     spin_s: float = 0.0002
     """Realtime: busy-wait this long before each deadline instead of sleeping (s)."""
+    rt_priority: int = 0
+    """Realtime: run the control loop thread under SCHED_FIFO at this priority (1-99; Linux,
+    needs CAP_SYS_NICE or root). 0 = normal scheduling. On a loaded machine this is what keeps
+    the 500 Hz period; a failure to set it is logged and the loop runs normally."""
     shared_memory: bool = True
     """Zenoh shared memory between local processes (camera frames)."""
     safety_status_rate_hz: float = 10.0
@@ -102,6 +106,8 @@ class DaemonConfig:
                 raise ConfigError(f"{name} must be > 0")
         if not 0.0 <= self.spin_s <= 0.01:
             raise ConfigError("spin_s must be in [0, 0.01]")
+        if not 0 <= self.rt_priority <= 99:
+            raise ConfigError("rt_priority must be in [0, 99] (0: normal scheduling)")
         if not self.listen and not self.connect:
             raise ConfigError("give at least one listen or connect endpoint")
         if self.clock == "lockstep" and self.hardware in ("real", "hil"):
@@ -511,6 +517,16 @@ class Daemon:
         period = 1.0 / self.cfg.rate_hz
         spin = self.cfg.spin_s
         clock = time.perf_counter
+        # Everything allocated so far (models, worlds, sessions) lives for the whole run: move it
+        # out of the collector's reach, so a full collection never scans it inside a tick.
+        gc.collect()
+        gc.freeze()
+        if self.cfg.rt_priority > 0:
+            try:  # Linux: the native id names this thread only (Zenoh's threads keep their policy)
+                os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO,
+                                      os.sched_param(self.cfg.rt_priority))
+            except (OSError, AttributeError) as e:
+                log.warning("cannot run the loop under SCHED_FIFO %d: %s", self.cfg.rt_priority, e)
         deadline = clock()
         last_start = deadline
         while not self._stop.is_set():
@@ -687,6 +703,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to, repeatable")
     p.add_argument("--config", metavar="FILE", help="TOML file with [daemon], [pipeline], [sim] tables")
     p.add_argument("--rate-hz", type=float, help="control rate (default 500)")
+    p.add_argument("--rt-priority", type=int, metavar="N",
+                   help="realtime: SCHED_FIFO priority 1-99 for the control loop thread (default 0: off)")
     p.add_argument("--clock", choices=["realtime", "lockstep"], help="clock mode (default realtime)")
     p.add_argument("--hardware", choices=["sim", "fake", "real", "hil"], help="devices (default sim)")
     p.add_argument("--no-camera", action="store_true", help="do not render/publish camera frames")
@@ -760,6 +778,8 @@ def config_from_args(args: argparse.Namespace) -> DaemonFile:
             over.setdefault("listen", f.daemon.listen if args.config else ())
     if args.rate_hz is not None:
         over["rate_hz"] = args.rate_hz
+    if args.rt_priority is not None:
+        over["rt_priority"] = args.rt_priority
     if args.clock is not None:
         over["clock"] = args.clock
     if args.hardware is not None:
