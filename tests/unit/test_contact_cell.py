@@ -1,8 +1,9 @@
 """Contact cell physics (perf_probe.md 4b): geometry-true insertion, jamming and blocking at
 0.07 mm clearance, F/T correctness, no tunnelling/NaN, admittance stability against the face.
 
-Each case runs ``PDLOR_CONTACT_EPISODES`` seeded episodes (default 8; the issue's 50 per case
-run in ``bench/validate_contact.py``) and must hold on every one of them."""
+Each case runs ``PDLOR_CONTACT_EPISODES`` seeded episodes (default 50, the issue's count; about
+a minute on 2 cores) and must hold on every one of them. ``bench/validate_contact.py`` prints
+the same cases as a table."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from pdlor.sim_hardware.contact_cell import (
 )
 from pdlor.sim_hardware.tool_geometry import PegHoleGeometry, hole_boxes
 
-N_EP = int(os.environ.get("PDLOR_CONTACT_EPISODES", "8"))
+N_EP = int(os.environ.get("PDLOR_CONTACT_EPISODES", "50"))
 ONE_PEG = ToolGeometry(peg_positions_m=((0.0, 0.0),))
 # the probe's stiff, force-limited position-controlled gantry (40 N push, 100 N lateral)
 STIFF = ContactCellConfig(drive_mode="position", drive_force_limit_n=(100.0, 100.0, 40.0),
