@@ -13,9 +13,9 @@ applied at the start of the next tick, in order. The pipeline owns the safety ru
 limits and the watchdog; the loop only forwards its verdicts to the arm (``protective_stop``
 on a simulated UR) and to the wire.
 
-Hardware is built by :func:`build_hardware`: ``sim`` (the PyBullet world), ``fake`` (the
-kinematic fakes of :mod:`pdlor.drivers.fake`, no physics) or ``real``/``hil`` (not available
-yet: a clear error).
+Hardware is built by :func:`build_hardware`: ``sim`` (the PyBullet world) or ``fake`` (the
+kinematic fakes of :mod:`pdlor.drivers.fake`, no physics); ``real`` and ``hil`` (the vendor
+drivers) are built by :func:`pdlor.hardware.build_device_hardware`, which the daemon calls.
 """
 
 from __future__ import annotations
@@ -149,9 +149,9 @@ def build_hardware(kind: str, rate_hz: float, lockstep: bool, sim_config: Any = 
         adv = (lambda: clock.advance(period)) if isinstance(clock, SteppedClock) else None  # type: ignore[union-attr]
         return Hardware("fake", devs, kin, clock, adv, close, {"note": "kinematic fakes, no physics"})
     if kind in ("real", "hil"):
-        raise DeviceNotAvailableError(
-            f"hardware {kind!r} is not available yet: the RTDE (UR10), CAN (ATI F/T) and RealSense "
-            "drivers are not wired into the daemon in this build; use --hardware sim")
+        raise ConfigError(
+            f"hardware {kind!r} needs the vendor drivers: build it with "
+            "pdlor.hardware.build_device_hardware (the daemon does)")
     raise ConfigError(f"unknown hardware {kind!r}; choose sim, fake, real or hil")
 
 

@@ -249,8 +249,8 @@ def test_rule_of(reason: str | None, rule: m.SafetyRule) -> None:
     assert rule_of(reason) == rule
 
 
-def test_real_hardware_is_a_clear_error() -> None:
-    from pdlor.errors import DeviceNotAvailableError
+def test_real_hardware_is_not_built_by_the_sim_factory() -> None:
+    from pdlor.errors import ConfigError
 
-    with pytest.raises(DeviceNotAvailableError, match="not available yet"):
+    with pytest.raises(ConfigError, match="build_device_hardware"):
         build_hardware("real", 500.0, False)
