@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController, discretize_msd
 from pdlor.errors import ConfigError, LimitViolation
 from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
 from pdlor.errors import ConfigError
 from pdlor.geometry import rotvec_to_matrix
