@@ -30,9 +30,10 @@ def main() -> None:
     p.add_argument("--mode", choices=["admittance", "position"], default="admittance")
     p.add_argument("--rt-priority", type=int, default=0,
                    help="daemon --rt-priority (SCHED_FIFO for its loop thread; needs root)")
+    p.add_argument("--spin-s", type=float, default=0.0002, help="daemon [daemon] spin_s: busy-wait before each deadline")
     a = p.parse_args()
     n = int(a.duration_s * a.rate_hz * 1.2) + 1000
-    cfg = f"[daemon]\nstats_window = {n}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
+    cfg = f"[daemon]\nstats_window = {n}\nspin_s = {a.spin_s}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
     args = ["--hardware", "sim", "--clock", "realtime", "--rate-hz", str(a.rate_hz),
             "--rt-priority", str(a.rt_priority)]
     if not a.camera:
