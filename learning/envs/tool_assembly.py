@@ -149,37 +149,91 @@ class SparseGoalReward:
 class Backend(Protocol):
     """What the env needs from the world (in-process simulation or the daemon)."""
 
+    tool_index: int
+    T_goal: np.ndarray
+    T_nominal_goal: np.ndarray
+
     def reset_episode(self, rng: np.random.Generator) -> None: ...
     def run_policy_step(self, action: np.ndarray) -> dict[str, Any]: ...
+    def observe(self) -> dict[str, Any]: ...
+    def set_reference_offset(self, offset_b_m: np.ndarray, rotvec_b_rad: np.ndarray | None = None) -> None: ...
+    def robot_state(self) -> dict[str, np.ndarray]: ...
     def close(self) -> None: ...
 
 
-class InProcessBackend:
-    """Contact cell + admittance controller in this process (fast path, no UR10 arm: the
-    admittance command is the flange pose). Built through :func:`make_backend`."""
+def _tool_matrix(position_m: tuple[float, float, float], yaw_rad: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    T[:3, 3] = position_m
+    return T
+
+
+class StepAccumulator:
+    """Per-control-step bookkeeping of one policy step, shared by both backends: failure (|F| or
+    |T| of the external wrench at the sensor over its limit, or a non-finite wrench), peaks and
+    means of |Fz|, |Tz| and of the norms."""
+
+    def __init__(self, cfg: ToolAssemblyConfig, n_ctrl: int) -> None:
+        self.cfg = cfg
+        self.n_ctrl = n_ctrl
+        self.failed = False
+        self.peak_f = self.peak_t = self.peak_fn = self.peak_tn = 0.0
+        self.sum_fz = self.sum_tz = 0.0
+        self.ext = np.zeros(6)
+
+    def add(self, ext: np.ndarray) -> bool:
+        """One control-step sample of the external wrench (ft_sensor frame, N, N*m); True when
+        the episode fails here (the caller stops the policy step)."""
+        self.ext = ext
+        if not np.all(np.isfinite(ext)):
+            self.failed = True
+            return True
+        f = float(np.linalg.norm(ext[:3]))
+        t = float(np.linalg.norm(ext[3:]))
+        self.peak_f, self.peak_t = max(self.peak_f, abs(ext[2])), max(self.peak_t, abs(ext[5]))
+        self.peak_fn, self.peak_tn = max(self.peak_fn, f), max(self.peak_tn, t)
+        self.sum_fz += abs(ext[2])
+        self.sum_tz += abs(ext[5])
+        if f > self.cfg.force_limit_n or t > self.cfg.torque_limit_nm:
+            self.failed = True
+        return self.failed
+
+    def result(self, T_flange: np.ndarray, depths: np.ndarray, full_depth_m: float) -> dict[str, Any]:
+        cfg, ext = self.cfg, self.ext
+        inserted = bool(np.all(depths > full_depth_m - cfg.success_depth_tolerance_m))
+        f_now = float(np.linalg.norm(ext[:3]))
+        t_now = float(np.linalg.norm(ext[3:]))
+        success = (not self.failed and inserted and f_now < cfg.force_limit_n
+                   and t_now < cfg.torque_limit_nm)
+        return {
+            "T_flange": T_flange, "wrench_ext_ft": ext, "failed": self.failed,
+            "success": success, "peg_depths_m": depths, "peak_abs_fz_n": self.peak_f,
+            "peak_abs_tz_nm": self.peak_t, "peak_f_n": self.peak_fn, "peak_t_nm": self.peak_tn,
+            "mean_abs_fz_n": self.sum_fz / self.n_ctrl,
+            "mean_abs_tz_nm": self.sum_tz / self.n_ctrl,
+        }
+
+
+class EpisodeTask:
+    """The task side shared by every backend (one code path): the tools of the cell frame, the
+    seeded sampling of the tool pose and of the hand-off error, the start pose, the insertion
+    drive (reference path), the scripted reference offset and the peg depths. Poses are in the
+    task's *cell* frame (z up, tool ``i`` nominally at ``(i * rack_spacing_m, 0, 0)``), metres."""
 
     def __init__(self, cfg: ToolAssemblyConfig) -> None:
         from pdlor.kinematics import ToolGeometry
-        from pdlor.sim_hardware.contact_cell import ContactCell, ContactCellConfig, ToolSpec
         from pdlor.sim_hardware.tool_geometry import PegHoleGeometry
 
         self.cfg = cfg
-        tg = ToolGeometry(peg_positions_m=((0.0, 0.0),)) if cfg.one_peg else ToolGeometry()
-        n_tools = cfg.n_tools if cfg.task == "multi-tool" else 1
-        geom = PegHoleGeometry(polygon_sides=cfg.hole_polygon_sides)
-        tools = [ToolSpec((i * cfg.rack_spacing_m, 0.0, 0.0), geometry=geom) for i in range(n_tools)]
-        self.cell = ContactCell(tools=tools, tool_geometry=tg, config=ContactCellConfig(
-            time_step_s=cfg.time_step_s, solver_iterations=cfg.solver_iterations,
-            solver_residual_threshold_m_s=cfg.solver_residual_threshold_m_s))
-        self.nominal_tool = [T.copy() for T in self.cell.T_cell_tool]
-        self.ctrl = AdmittanceController(cfg.admittance)
-        c = self.cell
-        self.wp = WrenchProcessor(WrenchProcessorConfig(
-            payload_mass_kg=c.cfg.payload_mass_kg, payload_com_ft_m=tuple(c._com_link_m),
-            ctrl_position_ft_m=(0.0, 0.0, -c.ft_in_flange_m)))
+        self.tool_geometry = ToolGeometry(peg_positions_m=((0.0, 0.0),)) if cfg.one_peg else ToolGeometry()
+        self.geometry = PegHoleGeometry(polygon_sides=cfg.hole_polygon_sides)
+        self.n_tools = cfg.n_tools if cfg.task == "multi-tool" else 1
+        self.nominal_tool = [_tool_matrix((i * cfg.rack_spacing_m, 0.0, 0.0)) for i in range(self.n_tools)]
+        self.peg_xy_m = np.asarray(self.tool_geometry.peg_positions_m, dtype=np.float64)
         self.n_ctrl = int(round(cfg.policy_dt_s / cfg.control_dt_s))
-        self.n_sub = max(1, int(round(cfg.control_dt_s / c.cfg.time_step_s)))
         self.tool_index = 0
+        self.T_tool = self.nominal_tool[0].copy()
         self.T_goal = np.eye(4)
         self.T_nominal_goal = np.eye(4)
         self.T_believed = np.eye(4)
@@ -189,9 +243,15 @@ class InProcessBackend:
         self.ref_travel_m = 0.0
         self.ref_progress_m = 0.0
 
-    def reset_episode(self, rng: np.random.Generator) -> None:
-        cfg, c = self.cfg, self.cell
-        c.restore_initial_state()  # an episode must not depend on the ones before it
+    def _place_tool(self, index: int, T_cell_tool: np.ndarray) -> None:
+        """Hook: the backend moves tool ``index`` to ``T_cell_tool`` (multi-tool jitter)."""
+
+    def sample_episode(self, rng: np.random.Generator) -> np.ndarray:
+        """Draw the episode (tool, its pose, the hand-off error) from ``rng`` and set the goal,
+        the believed goal, the reference path; returns the start flange pose T_cell_flange."""
+        from pdlor.sim_hardware.tool_geometry import T_TOOL_FLANGE_GOAL
+
+        cfg = self.cfg
         if cfg.task == "multi-tool":
             self.tool_index = int(rng.integers(len(self.nominal_tool)))
             T = self.nominal_tool[self.tool_index].copy()
@@ -200,13 +260,13 @@ class InProcessBackend:
             Rz = rotvec_to_matrix(np.array([0.0, 0.0, yaw]))
             T[:3, :3] = Rz @ T[:3, :3]
             T[:2, 3] += dxy
-            c.set_tool_pose(self.tool_index, T)
+            self._place_tool(self.tool_index, T)
         else:
             self.tool_index = 0
-        from pdlor.sim_hardware.tool_geometry import T_TOOL_FLANGE_GOAL
-
+            T = self.nominal_tool[0].copy()
+        self.T_tool = T
         self.T_nominal_goal = self.nominal_tool[self.tool_index] @ T_TOOL_FLANGE_GOAL
-        self.T_goal = c.goal_flange_pose_cell(self.tool_index)
+        self.T_goal = T @ T_TOOL_FLANGE_GOAL
         # hand-off error of coarse localisation
         r = cfg.handoff_position_error_m * math.sqrt(rng.uniform())
         phi = rng.uniform(0, 2 * math.pi)
@@ -222,28 +282,40 @@ class InProcessBackend:
         self.T_believed = Tb
         z_tool = Tb[:3, 2]  # flange z: the insertion direction
         T_start = Tb.copy()
-        T_start[:3, 3] -= z_tool * (c.geometry.peg_length_m + cfg.handoff_height_m)
+        T_start[:3, 3] -= z_tool * (self.geometry.peg_length_m + cfg.handoff_height_m)
         # pegs may not start inside material: lift until the lowest tip is above the face
         tips_depth = self._tip_depths_for(T_start)
         lift = max(0.0, float(np.max(tips_depth)) + 0.0002)
         T_start[2, 3] += lift
-        c.reset_flange(T_start, "cell")
         self.reference_offset_b[:] = 0.0
         self.reference_rot_b = np.eye(3)
         # reference path: from the start pose along z_tool to the believed goal + overtravel
         self.T_start = T_start
         self.ref_travel_m = float(z_tool @ (Tb[:3, 3] - T_start[:3, 3])) + cfg.insertion_overtravel_m
         self.ref_progress_m = 0.0
-        self.ctrl.reset(T_start)
-        self.wp.reset_filter()
+        return T_start
 
     def _tip_depths_for(self, T_cell_flange: np.ndarray) -> np.ndarray:
-        c = self.cell
-        L = c.geometry.peg_length_m
-        local = np.column_stack([c.peg_xy_m, np.full(c.n_pegs, L)])
+        """Depth of each peg tip below the episode tool's face (m, positive = inside) for a
+        flange pose T_cell_flange."""
+        L = self.geometry.peg_length_m
+        local = np.column_stack([self.peg_xy_m, np.full(len(self.peg_xy_m), L)])
         tips = (T_cell_flange[:3, :3] @ local.T).T + T_cell_flange[:3, 3]
-        T = c.T_cell_tool[self.tool_index]
+        T = self.T_tool
         return -(T[:3, :3].T @ (tips - T[:3, 3]).T).T[:, 2]
+
+    def _peg_tips_for(self, T_cell_flange: np.ndarray) -> np.ndarray:
+        L = self.geometry.peg_length_m
+        local = np.column_stack([self.peg_xy_m, np.full(len(self.peg_xy_m), L)])
+        return (T_cell_flange[:3, :3] @ local.T).T + T_cell_flange[:3, 3]
+
+    def _advance_reference(self) -> bool:
+        """One control step of the insertion drive; True when the reference moved."""
+        if self.ref_progress_m < self.ref_travel_m:
+            v_dt = self.cfg.insertion_speed_m_s * self.cfg.control_dt_s
+            self.ref_progress_m = min(self.ref_travel_m, self.ref_progress_m + v_dt)
+            return True
+        return False
 
     def _reference(self) -> np.ndarray:
         T = self.T_start.copy()
@@ -251,11 +323,7 @@ class InProcessBackend:
         T[:3, :3] = self.reference_rot_b @ T[:3, :3]
         return T
 
-    def set_reference_offset(self, offset_b_m: np.ndarray,
-                             rotvec_b_rad: np.ndarray | None = None) -> None:
-        """Shift the admittance reference (scripted search policies only): translation
-        ``offset_b_m`` (3,) m and, if given, a rotation ``rotvec_b_rad`` (3,) rad applied on the
-        left of the start orientation (base/cell axes)."""
+    def _store_reference_offset(self, offset_b_m: np.ndarray, rotvec_b_rad: np.ndarray | None) -> None:
         off = np.asarray(offset_b_m, dtype=np.float64)
         if off.shape != (3,) or not np.all(np.isfinite(off)):
             raise LimitViolation(f"reference offset must be 3 finite values (m), got {offset_b_m!r}")
@@ -266,6 +334,43 @@ class InProcessBackend:
                                      f"got {rotvec_b_rad!r}")
             self.reference_rot_b = rotvec_to_matrix(rv)
         self.reference_offset_b[:] = off
+
+
+class InProcessBackend(EpisodeTask):
+    """Contact cell + admittance controller in this process (fast path, no UR10 arm: the
+    admittance command is the flange pose). Built through :func:`make_backend`."""
+
+    def __init__(self, cfg: ToolAssemblyConfig) -> None:
+        super().__init__(cfg)
+        from pdlor.sim_hardware.contact_cell import ContactCell, ContactCellConfig, ToolSpec
+
+        tools = [ToolSpec((i * cfg.rack_spacing_m, 0.0, 0.0), geometry=self.geometry) for i in range(self.n_tools)]
+        self.cell = ContactCell(tools=tools, tool_geometry=self.tool_geometry, config=ContactCellConfig(
+            time_step_s=cfg.time_step_s, solver_iterations=cfg.solver_iterations,
+            solver_residual_threshold_m_s=cfg.solver_residual_threshold_m_s))
+        self.ctrl = AdmittanceController(cfg.admittance)
+        c = self.cell
+        self.wp = WrenchProcessor(WrenchProcessorConfig(
+            payload_mass_kg=c.cfg.payload_mass_kg, payload_com_ft_m=tuple(c._com_link_m),
+            ctrl_position_ft_m=(0.0, 0.0, -c.ft_in_flange_m)))
+        self.n_sub = max(1, int(round(cfg.control_dt_s / c.cfg.time_step_s)))
+
+    def _place_tool(self, index: int, T_cell_tool: np.ndarray) -> None:
+        self.cell.set_tool_pose(index, T_cell_tool)
+
+    def reset_episode(self, rng: np.random.Generator) -> None:
+        self.cell.restore_initial_state()  # an episode must not depend on the ones before it
+        T_start = self.sample_episode(rng)
+        self.cell.reset_flange(T_start, "cell")
+        self.ctrl.reset(T_start)
+        self.wp.reset_filter()
+
+    def set_reference_offset(self, offset_b_m: np.ndarray,
+                             rotvec_b_rad: np.ndarray | None = None) -> None:
+        """Shift the admittance reference (scripted search policies only): translation
+        ``offset_b_m`` (3,) m and, if given, a rotation ``rotvec_b_rad`` (3,) rad applied on the
+        left of the start orientation (base/cell axes)."""
+        self._store_reference_offset(offset_b_m, rotvec_b_rad)
         self.ctrl.set_reference(self._reference())
 
     def robot_state(self) -> dict[str, np.ndarray]:
@@ -280,53 +385,19 @@ class InProcessBackend:
     def run_policy_step(self, action: np.ndarray) -> dict[str, Any]:
         cfg, c, ctrl, wp = self.cfg, self.cell, self.ctrl, self.wp
         ctrl.set_stiffness_action(action)
-        failed = False
-        peak_f = 0.0
-        peak_t = 0.0
-        peak_fn = 0.0
-        peak_tn = 0.0
-        sum_fz = 0.0
-        sum_tz = 0.0
-        ext = np.zeros(6)
+        acc = StepAccumulator(cfg, self.n_ctrl)
         dt = cfg.control_dt_s
-        v_dt = cfg.insertion_speed_m_s * dt
         for _ in range(self.n_ctrl):
-            if self.ref_progress_m < self.ref_travel_m:
-                self.ref_progress_m = min(self.ref_travel_m, self.ref_progress_m + v_dt)
+            if self._advance_reference():
                 ctrl.set_reference(self._reference())
             R_ft = c.ft_pose_b()[:3, :3]
             w_ctrl = wp.process(c.wrench_ft, R_ft, dt)
-            ext = wp.external_ft
             T_cmd = ctrl.update(w_ctrl, dt)
             c.set_flange_command(T_cmd, "cell")
             c.step_physics(self.n_sub)
-            ext = c.wrench_ft - c.payload_weight_ft()
-            if not np.all(np.isfinite(ext)):
-                failed = True
+            if acc.add(c.wrench_ft - c.payload_weight_ft()):
                 break
-            f = float(np.linalg.norm(ext[:3]))
-            t = float(np.linalg.norm(ext[3:]))
-            peak_f, peak_t = max(peak_f, abs(ext[2])), max(peak_t, abs(ext[5]))
-            peak_fn, peak_tn = max(peak_fn, f), max(peak_tn, t)
-            sum_fz += abs(ext[2])
-            sum_tz += abs(ext[5])
-            if f > cfg.force_limit_n or t > cfg.torque_limit_nm:
-                failed = True
-                break
-        depths = c.peg_depths_m(self.tool_index)
-        full = c.geometry.peg_length_m
-        inserted = bool(np.all(depths > full - cfg.success_depth_tolerance_m))
-        f_now = float(np.linalg.norm(ext[:3]))
-        t_now = float(np.linalg.norm(ext[3:]))
-        success = (not failed and inserted and f_now < cfg.force_limit_n
-                   and t_now < cfg.torque_limit_nm)
-        return {
-            "T_flange": c.flange_pose_cell(), "wrench_ext_ft": ext, "failed": failed,
-            "success": success, "peg_depths_m": depths, "peak_abs_fz_n": peak_f,
-            "peak_abs_tz_nm": peak_t, "peak_f_n": peak_fn, "peak_t_nm": peak_tn,
-            "mean_abs_fz_n": sum_fz / self.n_ctrl,
-            "mean_abs_tz_nm": sum_tz / self.n_ctrl,
-        }
+        return acc.result(c.flange_pose_cell(), c.peg_depths_m(self.tool_index), c.geometry.peg_length_m)
 
     def observe(self) -> dict[str, Any]:
         c = self.cell
@@ -336,16 +407,17 @@ class InProcessBackend:
         self.cell.close()
 
 
-def make_backend(cfg: ToolAssemblyConfig, backend: str) -> InProcessBackend:
-    """The env's only way to the simulator (layer rule: learning reaches sim through a factory)."""
+def make_backend(cfg: ToolAssemblyConfig, backend: str, **backend_options: Any) -> Backend:
+    """The env's only way to the simulator (layer rule: learning reaches sim through a factory).
+    ``backend_options`` go to :class:`~pdlor.learning.envs.daemon_backend.DaemonBackend`."""
     if backend == "inprocess":
+        if backend_options:
+            raise ConfigError(f"options {sorted(backend_options)} apply to backend='daemon' only")
         return InProcessBackend(cfg)
     if backend == "daemon":
-        raise NotImplementedError(
-            "backend='daemon' (hardware-in-the-loop through pdlor.client.RobotClient.step in "
-            "lockstep) is not wired yet: it needs the daemon to host the contact cell in its "
-            "SimWorld, an episode-reset command that places the flange at the hand-off pose and "
-            "a stiffness-action command; use backend='inprocess'")
+        from pdlor.learning.envs.daemon_backend import DaemonBackend
+
+        return DaemonBackend(cfg, **backend_options)
     raise ConfigError(f"backend must be 'inprocess' or 'daemon', got {backend!r}")
 
 
@@ -356,12 +428,32 @@ class ToolAssemblyEnv(gym.Env):
 
     def __init__(self, task: Task = "single-tool", backend: str = "inprocess",
                  config: ToolAssemblyConfig | None = None, reward_fn: Any = None,
+                 daemon_endpoint: str | None = None, robot_id: str = "ur10",
+                 spawn_daemon: bool | None = None, daemon_ticks_per_query: int = 1,
+                 daemon_sim_overrides: dict[str, Any] | None = None, daemon_arm_limits_scale: float = 10.0,
                  **overrides: Any) -> None:
+        """``backend``: 'inprocess' (contact cell + admittance controller here) or 'daemon'
+        (a lockstep ``pdlor daemon`` whose simulated world hosts the contact cell, over Zenoh;
+        see :mod:`pdlor.learning.envs.daemon_backend`). Daemon options: ``daemon_endpoint``
+        (Zenoh endpoint of a running lockstep daemon; None: start one, ``spawn_daemon``),
+        ``robot_id``, ``daemon_ticks_per_query`` (1: a step query per 2 ms control tick, the
+        in-process semantics; 10: one per policy step, faster), ``daemon_sim_overrides``
+        (extra ``[sim]`` keys of a spawned daemon), ``daemon_arm_limits_scale`` (factor on the
+        UR10's ruckig acceleration/jerk limits in a spawned daemon).
+        ``overrides``: fields of
+        :class:`ToolAssemblyConfig`."""
         base = config or ToolAssemblyConfig()
         import dataclasses
 
         self.cfg = dataclasses.replace(base, task=task, **overrides)
-        self.backend = make_backend(self.cfg, backend)
+        opts: dict[str, Any] = {}
+        if backend == "daemon":
+            opts = {"endpoint": daemon_endpoint, "robot_id": robot_id, "spawn": spawn_daemon,
+                    "ticks_per_query": daemon_ticks_per_query, "sim_overrides": daemon_sim_overrides,
+                    "arm_limits_scale": daemon_arm_limits_scale}
+        elif daemon_endpoint is not None or spawn_daemon or daemon_sim_overrides:
+            raise ConfigError("daemon_endpoint / spawn_daemon need backend='daemon'")
+        self.backend = make_backend(self.cfg, backend, **opts)
         self.reward_fn = reward_fn or SparseGoalReward(self.cfg)
         self.observation_space = spaces.Dict({
             "observation": spaces.Box(-10.0, 10.0, (12,), np.float32),
@@ -432,7 +524,8 @@ class ToolAssemblyEnv(gym.Env):
 
     def robot_state(self) -> dict[str, np.ndarray]:
         """Scripted policies only: the robot's own flange pose, admittance reference and peg tip
-        positions (no hole pose); see :meth:`InProcessBackend.robot_state`."""
+        positions (no hole pose); see :meth:`InProcessBackend.robot_state` (the daemon backend
+        gives the same from the daemon's joint state and its own reference path)."""
         return self.backend.robot_state()
 
     def close(self) -> None:

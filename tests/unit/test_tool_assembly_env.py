@@ -142,9 +142,45 @@ def test_multi_tool_randomises_tool_and_pose():
         e.close()
 
 
-def test_daemon_backend_seam_is_explicit():
-    with pytest.raises(NotImplementedError, match="daemon"):
-        ToolAssemblyEnv(backend="daemon")
+def test_backend_options_are_validated():
+    from pdlor.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="backend"):
+        ToolAssemblyEnv(backend="ros")
+    with pytest.raises(ConfigError, match="daemon"):
+        ToolAssemblyEnv(daemon_endpoint="tcp/127.0.0.1:1")  # in-process backend
+    with pytest.raises(ConfigError, match="ticks_per_query"):
+        ToolAssemblyEnv(backend="daemon", daemon_ticks_per_query=0)
+    with pytest.raises(ConfigError, match="arm_limits_scale"):
+        ToolAssemblyEnv(backend="daemon", daemon_arm_limits_scale=0.5)
+
+
+@pytest.mark.parametrize("task", ["single-tool", "multi-tool"])
+def test_daemon_config_is_a_valid_daemon_file_whose_payload_model_matches_the_world(tmp_path, task):
+    """The generated daemon config loads with the daemon's own loader; the payload it gives the
+    wrench processing is what the world's F/T sensor really carries (static reading, any pose)."""
+    from pdlor.daemon import load_config
+    from pdlor.learning.envs.daemon_backend import daemon_config_toml, world_payload_ft
+    from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld
+
+    cfg = ToolAssemblyConfig(task=task)
+    path = tmp_path / "d.toml"
+    path.write_text(daemon_config_toml(cfg, "envtest", "tcp/127.0.0.1:7999"))
+    f = load_config(path)
+    assert f.daemon.clock == "lockstep" and f.daemon.robot_id == "envtest" and not f.daemon.camera
+    assert f.sim.contact_cell and len(f.sim.tools) == (3 if task == "multi-tool" else 1)
+    assert f.pipeline.admittance == cfg.admittance
+    assert f.pipeline.safety.force_limit_n > cfg.force_limit_n
+    mass, com = world_payload_ft(f.sim)
+    assert f.pipeline.wrench.payload_mass_kg == pytest.approx(mass)
+    with SimWorld(f.sim) as w:
+        q = np.asarray(w.config.q_home_rad) + np.array([0.0, 0.2, -0.3, 0.4, 0.3, 0.5])
+        w.reset(q)
+        w.step(50)
+        R = w.kinematics.fk(w.joint_state()[0], "ft_sensor")[:3, :3]
+        g_ft = R.T @ np.array([0.0, 0.0, -mass * GRAVITY_M_S2])
+        expect = np.concatenate([g_ft, np.cross(com, g_ft)])
+        assert np.allclose(w.ft_raw_ft(), expect, atol=0.02), (w.ft_raw_ft(), expect)
 
 
 def test_episodes_do_not_depend_on_history():

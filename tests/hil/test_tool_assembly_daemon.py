@@ -1,0 +1,144 @@
+"""``ToolAssemblyEnv(backend="daemon")``: the task through a lockstep ``pdlor daemon`` (a
+subprocess on a free loopback port, real Zenoh) whose simulated world hosts the contact cell.
+
+Measured on the development machine (seed 1, single-tool, 2 mm / 2 deg hand-off error, fixed
+action (0.1, 0.1, 0.3, 0, 0, 0), first 55 steps, default arm_limits_scale 10): Fz traces of the
+two backends differ by 5.4 N at the first impact (step 7: the daemon's command path through the
+arm hits harder), then by 0.5 N on average (at most 1.7 N) while the force builds up to ~24 N;
+the daemon's peg depth (forward kinematics of the arm) is up to 0.15 mm deeper than the in-process
+one (the cell's 2e5 N/m drive spring). The tolerances below are about twice that."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium.utils import env_checker as ec
+from gymnasium.utils.passive_env_checker import env_reset_passive_checker, env_step_passive_checker
+
+from pdlor.learning.envs.tool_assembly import ToolAssemblyEnv
+
+pytestmark = [pytest.mark.hil, pytest.mark.slow]
+
+LOW = np.array([0.1, 0.1, 0.3, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def denv():
+    e = ToolAssemblyEnv(task="single-tool", backend="daemon")
+    yield e
+    e.close()
+
+
+def _run(env, seed, action, n):
+    obs, _ = env.reset(seed=seed)
+    obs0 = obs
+    fz, depth, infos = [], [], []
+    for _ in range(n):
+        obs, r, term, trunc, info = env.step(action)
+        fz.append(obs["observation"][8] * env.cfg.force_limit_n)
+        depth.append(float(np.max(info["peg_depths_m"])))
+        infos.append((r, term, trunc, info))
+        if term or trunc:
+            break
+    return obs0, np.array(fz), np.array(depth), infos
+
+
+def test_env_checker_spaces_and_reward_consistency(denv):
+    """gymnasium's checks (its check_env minus the exact info comparison of
+    check_step_determinism, see below), spaces, reward consistency."""
+    ec.check_reset_return_type(denv)
+    ec.check_reset_seed_determinism(denv)  # exact: same seed -> same observation
+    ec.check_reset_options(denv)
+    env_reset_passive_checker(denv, seed=3)
+    env_step_passive_checker(denv, denv.action_space.sample())
+    # step determinism: after other episodes the daemon's world is not bit-identical to the last
+    # reset (differences ~1e-9 rad in the joints after a step); gymnasium's check_env compares
+    # info exactly and fails on the peg depths, the observations agree to its 1e-5 tolerance
+    a = denv.action_space.sample()
+    denv.reset(seed=11)
+    o0, r0, *_ = denv.step(a)
+    denv.reset(seed=12)
+    for _ in range(3):
+        denv.step(denv.action_space.sample())
+    denv.reset(seed=11)
+    o1, r1, *_ = denv.step(a)
+    for k in o0:
+        assert np.allclose(o0[k], o1[k], rtol=1e-5, atol=1e-5), k
+    assert r0 == r1
+    obs, info = denv.reset(seed=5)
+    assert denv.observation_space.contains(obs)
+    obs2, r, term, trunc, info = denv.step(denv.action_space.sample())
+    assert denv.observation_space.contains(obs2)
+    assert r == float(denv.compute_reward(obs2["achieved_goal"], obs2["desired_goal"], info))
+    assert info["peg_depths_m"].shape == (3,)
+
+
+def test_aligned_episode_inserts_through_the_daemon(denv):
+    """No hand-off error, fixed low stiffness: the pegs go in; success comes from the daemon's
+    joint state (FK peg depths), not from anything the env sets itself."""
+    cfg = denv.cfg
+    e = ToolAssemblyEnv(task="single-tool", backend="daemon", daemon_endpoint=denv.backend.endpoint,
+                        handoff_position_error_m=0.0, handoff_orientation_error_rad=0.0)
+    try:
+        assert e.backend.proc is None  # the running daemon is reused, not spawned
+        _, fz, depth, infos = _run(e, 0, LOW, cfg.max_episode_steps)
+        r, term, trunc, info = infos[-1]
+        assert term and info["is_success"] and not info["failure"], info
+        assert len(infos) < cfg.max_episode_steps
+        assert np.all(info["peg_depths_m"] > 0.0144 - cfg.success_depth_tolerance_m)
+        assert np.all(np.diff(depth) > -1e-5)  # monotonic progress
+        assert info["episode_stats"]["peak_f_n"] < 5.0
+        assert r == 0.0  # in the goal region
+    finally:
+        e.close()
+
+
+def test_seeded_episode_matches_in_process(denv):
+    """2 mm / 2 deg hand-off error: the pegs land on the face and the force builds up as the
+    reference moves on; the first 55 steps (1.1 s) of both backends agree."""
+    N = 55
+    inproc = ToolAssemblyEnv(task="single-tool")
+    try:
+        o_a, fz_a, d_a, inf_a = _run(inproc, 1, LOW, N)
+    finally:
+        inproc.close()
+    o_b, fz_b, d_b, inf_b = _run(denv, 1, LOW, N)
+    # same sampled episode: identical goals, start pose within the IK tolerance
+    assert np.allclose(o_a["desired_goal"], o_b["desired_goal"], atol=1e-6)
+    assert np.allclose(o_a["observation"][:6], o_b["observation"][:6], atol=1e-3)
+    assert len(fz_a) == len(fz_b) == N  # neither fails nor succeeds
+    diff = np.abs(fz_a - fz_b)
+    assert np.max(diff) < 10.0, np.round(fz_a - fz_b, 2)  # the first impact (through the arm)
+    assert np.mean(diff) < 1.0, np.round(fz_a - fz_b, 2)
+    assert diff[-1] < 3.0
+    assert np.min(fz_b) < -15.0  # the pegs press on the face (the force builds up)
+    assert np.max(np.abs(d_a - d_b)) < 0.0003
+    assert np.max(d_b) < 0.0005  # blocked on the face, like in process
+    assert not inf_b[-1][3]["failure"]
+
+
+def test_batched_ticks_and_multi_tool_frames_match_in_process():
+    """multi-tool (the episode's jittered tool is mapped onto the daemon's fixed tool) with one
+    query per 9 ticks: same goals and start, similar force build-up; the daemon goes on close()."""
+    d = ToolAssemblyEnv(task="multi-tool", backend="daemon", daemon_ticks_per_query=10)
+    proc = d.backend.proc
+    try:
+        inproc = ToolAssemblyEnv(task="multi-tool")
+        try:
+            o_a, fz_a, _, inf_a = _run(inproc, 4, LOW, 40)
+        finally:
+            inproc.close()
+        o_b, fz_b, _, inf_b = _run(d, 4, LOW, 40)
+        assert inf_a[0][3]["tool_index"] == inf_b[0][3]["tool_index"]
+        assert np.allclose(o_a["desired_goal"], o_b["desired_goal"], atol=1e-6)
+        assert np.abs(o_a["desired_goal"]).max() > 0.05  # the tool really was jittered
+        assert np.allclose(o_a["observation"][:6], o_b["observation"][:6], atol=1e-3)
+        assert len(fz_a) == len(fz_b) == 40
+        # one sample per 9 ticks: the first impact is caught at a different phase; afterwards close
+        assert np.max(np.abs(fz_a - fz_b)) < 8.0, np.round(fz_a - fz_b, 2)
+        assert np.mean(np.abs(fz_a[5:] - fz_b[5:])) < 1.0, np.round(fz_a - fz_b, 2)
+        assert d.backend.stats["queries"] < 3 * d.backend.stats["ticks"] / 10 + 5
+    finally:
+        d.close()
+    assert proc is not None and proc.poll() is not None  # stopped
+    assert proc.returncode == 0
