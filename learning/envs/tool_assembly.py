@@ -37,6 +37,13 @@ reference, peg tips by forward kinematics; never the hole pose). The scripted sp
 Each reset rebuilds the contact cell's PyBullet world (about 6 ms): episode ``seed`` plays out
 the same whatever ran before it (Bullet's contact caches would otherwise carry over).
 
+Backends: ``backend="inprocess"`` (:class:`InProcessBackend`: the cell and the admittance
+controller here, an ideal arm) or ``backend="daemon"``
+(:class:`~pdlor.learning.envs.daemon_backend.DaemonBackend`: a lockstep ``pdlor daemon`` whose
+simulated UR10 world hosts the cell, over Zenoh; its module docstring lists how the two differ).
+Both run the task through :class:`EpisodeTask` and :class:`StepAccumulator`: one code path for
+sampling, the insertion drive, peg depths, failure checks and statistics.
+
 Termination: success (every peg within ``success_depth_tolerance_m`` of full depth, 14.4 mm, with
 |F| < force limit and |T| < torque limit) or failure (|F| or |T| of the compensated wrench over
 its limit at any control step). Truncation: ``max_episode_steps`` (100) reached.
