@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from pdlor.geometry import rotation_to_quat_scalar
+
 
 def all_finite(a: np.ndarray) -> bool:
     """True when every element is finite (conservative: magnitudes beyond 1e154 also count
@@ -42,27 +44,7 @@ def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle, angle in [0, pi]) of a proper rotation matrix (3x3, or the
     rotation block of a 4x4); same result as pdlor.geometry.matrix_to_rotvec, scalar
     arithmetic, no validation (for matrices the control code produced itself)."""
-    r = R.tolist()
-    r00, r01, r02 = r[0][0], r[0][1], r[0][2]
-    r10, r11, r12 = r[1][0], r[1][1], r[1][2]
-    r20, r21, r22 = r[2][0], r[2][1], r[2][2]
-    t = r00 + r11 + r22
-    if t > 0.0:
-        s = 2.0 * math.sqrt(t + 1.0)
-        x, y, z, w = (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s
-    elif r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        x, y, z, w = 0.25 * s, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s
-    elif r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        x, y, z, w = (r01 + r10) / s, 0.25 * s, (r12 + r21) / s, (r02 - r20) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-        x, y, z, w = (r02 + r20) / s, (r12 + r21) / s, 0.25 * s, (r10 - r01) / s
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
+    x, y, z, w = rotation_to_quat_scalar(R)
     sv = math.sqrt(x * x + y * y + z * z)
     if sv < 1e-12:
         return np.array((2.0 * x, 2.0 * y, 2.0 * z))

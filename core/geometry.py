@@ -62,10 +62,11 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     return quat_normalize(np.array(q))
 
 
-def _rotation_to_quat_fast(T: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w; w >= 0) of the rotation block of ``T`` (3x3 or 4x4), in
-    scalar arithmetic (same result as :func:`matrix_to_quat` for a proper rotation matrix).
-    No validation: for matrices the code itself produced (forward kinematics)."""
+def rotation_to_quat_scalar(T: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of the rotation block of ``T`` (3x3 or
+    4x4), in scalar arithmetic (same result as :func:`matrix_to_quat` for a proper rotation
+    matrix). No validation: for matrices the code itself produced (forward kinematics, the
+    controllers' own products), where numpy's per-call overhead on 3x3 arrays dominates."""
     r = T.tolist()
     r00, r01, r02 = r[0][0], r[0][1], r[0][2]
     r10, r11, r12 = r[1][0], r[1][1], r[1][2]
@@ -86,7 +87,11 @@ def _rotation_to_quat_fast(T: np.ndarray) -> np.ndarray:
     n = math.sqrt(x * x + y * y + z * z + w * w)
     if w < 0.0:
         n = -n
-    return np.array((x / n, y / n, z / n, w / n))
+    return x / n, y / n, z / n, w / n
+
+
+def _rotation_to_quat_fast(T: np.ndarray) -> np.ndarray:
+    return np.array(rotation_to_quat_scalar(T))
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
