@@ -53,6 +53,7 @@ from typing import Protocol
 import numpy as np
 
 from pdlor.control._fast import all_finite, matrix_to_rotvec
+from pdlor.drivers.base import check_vector
 from pdlor.errors import ConfigError, LimitViolation
 
 # UR10 (CB3/e-series) joint limits: +-360 deg on every joint; speed 120 deg/s on base and
@@ -161,16 +162,7 @@ _WRENCH_EMA = 0.3
 """Weight of the newest sample in RECOVERY's force/torque average (about 3 ticks)."""
 
 
-def _as6(name: str, v: object, n: int = 6) -> np.ndarray:
-    try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise LimitViolation(f"{name}: not numeric: {v!r}") from e
-    if a.shape != (n,):
-        raise LimitViolation(f"{name}: expected {n} values, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise LimitViolation(f"{name}: contains NaN or inf: {a}")
-    return a
+_as6 = check_vector  # float64 (n,), NaN/inf/shape -> LimitViolation (the drivers' own check)
 
 
 class SafetySupervisor:
