@@ -24,15 +24,19 @@ Wire format of one frame (one Zenoh sample, little-endian, 23 bytes + data, no p
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import struct
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import can
 from can import BusABC, CanInitializationError, CanOperationError, Message
+
+log = logging.getLogger(__name__)
 
 WIRE_VERSION = 1
 HEADER = struct.Struct("<BBB8sId")
@@ -111,6 +115,8 @@ class ZenohCanBus(BusABC):
         self._receive_own = bool(receive_own_messages)
         self._rx: queue.SimpleQueue[Message | None] = queue.SimpleQueue()  # C-level, fast wake-up
         self._rx_max = max(1, int(rx_queue_size))
+        self._handler: Callable[[Message], None] | None = None
+        self.handler_errors = 0
         self._closed = False
         self.rx_dropped = 0
         """Frames discarded because the receive queue was full."""
@@ -153,7 +159,30 @@ class ZenohCanBus(BusABC):
         if sender == self._sender:
             if not self._receive_own or self._own_session:
                 return  # (with an own session, own frames are looped back in send)
+        handler = self._handler
+        if handler is not None and sender != self._sender:
+            try:
+                handler(msg)
+            except Exception:  # noqa: BLE001 - a handler fault must not kill Zenoh's thread
+                self.handler_errors += 1
+                log.exception("pdlor_zenoh: receive handler failed")
+            return
         self._enqueue(msg, own=sender == self._sender)
+
+    def set_receive_handler(self, handler: Callable[[Message], None] | None) -> None:
+        """Deliver received frames to ``handler`` on Zenoh's own thread instead of queueing them
+        for :meth:`recv` (``None`` restores queueing). A pdlor extension for responders such as
+        the simulated ATI board: it saves a thread hand-off per frame. Calls are serialised."""
+        if handler is None:
+            self._handler = None
+            return
+        lock = threading.Lock()
+
+        def serialised(msg: Message) -> None:
+            with lock:
+                handler(msg)
+
+        self._handler = serialised
 
     def _enqueue(self, msg: Message, own: bool) -> None:
         if own:

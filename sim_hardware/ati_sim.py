@@ -315,15 +315,30 @@ class SimAtiNetCanOem:
                 self.handle(msg)
 
     def start(self) -> SimAtiNetCanOem:
-        """Answer frames in a background thread."""
+        """Answer frames: directly on the bus's receive thread when the bus offers a receive
+        handler (pdlor_zenoh: one thread hand-off less per frame), else in a background thread
+        reading ``bus.recv``."""
+        set_handler = getattr(self.bus, "set_receive_handler", None)
+        if set_handler is not None:
+            self._stop.clear()
+            set_handler(self._on_frame)
+            self._direct = True
+            return self
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="sim-ati-netcanoem", daemon=True)
             self._thread.start()
         return self
 
+    def _on_frame(self, msg: object) -> None:
+        if not self._stop.is_set() and getattr(msg, "is_rx", True):
+            self.handle(msg)  # type: ignore[arg-type]
+
     def stop(self) -> None:
         self._stop.set()
+        if getattr(self, "_direct", False):
+            self.bus.set_receive_handler(None)
+            self._direct = False
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None

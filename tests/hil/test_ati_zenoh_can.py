@@ -66,6 +66,41 @@ def test_two_buses_exchange_frames_and_drop_their_own(tcp_port):
         a.send(can.Message(arbitration_id=1))
 
 
+def test_receive_handler_gets_frames_instead_of_the_queue(tcp_port):
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    ch = uuid.uuid4().hex
+    a = can.Bus(interface="pdlor_zenoh", channel=ch, listen=[ep], ignore_config=True)
+    b = can.Bus(interface="pdlor_zenoh", channel=ch, connect=[ep], wait_for_peer_s=10.0, ignore_config=True)
+    got: list[can.Message] = []
+    try:
+        deadline = time.monotonic() + 10.0
+        while not a.peer_connected:
+            assert time.monotonic() < deadline, "a never saw b"
+            time.sleep(0.005)
+
+        def handler(m: can.Message) -> None:
+            if m.data[0] == 13:
+                raise RuntimeError("a faulty handler must not kill the bus")
+            got.append(m)
+
+        b.set_receive_handler(handler)
+        for i in range(20):
+            a.send(can.Message(arbitration_id=0x200, data=bytes([i]), is_extended_id=False))
+        deadline = time.monotonic() + 5.0
+        while len(got) < 19 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert [m.data[0] for m in got] == [i for i in range(20) if i != 13]
+        assert b.handler_errors == 1
+        assert b.recv(0.1) is None  # handled frames are not queued as well
+        b.set_receive_handler(None)
+        a.send(can.Message(arbitration_id=0x201, data=b"\x07", is_extended_id=False))
+        m = b.recv(5.0)
+        assert m is not None and m.arbitration_id == 0x201  # back to queueing
+    finally:
+        b.shutdown()
+        a.shutdown()
+
+
 def test_wait_for_peer_times_out_with_clear_error(tcp_port):
     with pytest.raises(can.CanInitializationError, match="no peer"):
         ZenohCanBus(uuid.uuid4().hex, connect=[f"tcp/127.0.0.1:{tcp_port}"], wait_for_peer_s=0.3)
