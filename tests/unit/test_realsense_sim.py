@@ -6,13 +6,15 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+
+# pyrealsense2 is a pinned dependency (scripts/setup.sh installs its libusb): a failed import
+# must fail the suite, not skip the camera tests.
+import pyrealsense2 as rs  # noqa: E402
 import pytest
 
 from pdlor.drivers.realsense import RealSenseConfig, RealSenseD435i
 from pdlor.errors import DeviceNotAvailableError, DeviceTimeoutError, NotConnectedError
 from pdlor.sim_hardware.realsense_sim import D435iCameraModel, PlaneBoxScene, SimRealSenseD435i
-
-rs = pytest.importorskip("pyrealsense2")
 
 SCENE = PlaneBoxScene(plane_z_m=1.0, box_min_m=(-0.10, -0.06, 0.70), box_max_m=(0.10, 0.06, 0.85))
 
