@@ -463,16 +463,23 @@ class Daemon:
             reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
         query.reply(self.keys.reset, reply)
 
+    def _decode_query(self, query: Any, name: str, msg_type: m.MsgType) -> m.Message | bytes:
+        """The query's request message, or (malformed: counted) the encoded error reply."""
+        assert self.loop is not None
+        payload = query.payload
+        try:
+            return m.decode(payload.to_bytes() if payload is not None else b"", msg_type)
+        except ProtocolError as e:
+            self.loop.count_malformed(name, str(e))
+            return m.ErrorReply(m.ErrorCode.MALFORMED, str(e)).encode()
+
     def _serve_reset(self, query: Any) -> bytes:
         loop = self.loop
         hw = self._hw
         assert loop is not None and hw is not None
-        payload = query.payload
-        try:
-            req = m.decode(payload.to_bytes() if payload is not None else b"", m.MsgType.RESET_REQUEST)
-        except ProtocolError as e:
-            loop.count_malformed("reset", str(e))
-            return m.ErrorReply(m.ErrorCode.MALFORMED, str(e)).encode()
+        req = self._decode_query(query, "reset", m.MsgType.RESET_REQUEST)
+        if isinstance(req, bytes):
+            return req
         assert isinstance(req, m.ResetRequest)
         if hw.world is None:
             return m.ErrorReply(m.ErrorCode.REJECTED, "reset needs simulated hardware").encode()
@@ -640,12 +647,9 @@ class Daemon:
         loop = self.loop
         hw = self._hw
         assert loop is not None and hw is not None
-        payload = query.payload
-        try:
-            req = m.decode(payload.to_bytes() if payload is not None else b"", m.MsgType.STEP_REQUEST)
-        except ProtocolError as e:
-            loop.count_malformed("step", str(e))
-            return m.ErrorReply(m.ErrorCode.MALFORMED, str(e)).encode()
+        req = self._decode_query(query, "step", m.MsgType.STEP_REQUEST)
+        if isinstance(req, bytes):
+            return req
         assert isinstance(req, m.StepRequest)
         if req.command is not None:
             key = self.keys.command_key(req.command.TYPE)[len(self.keys.prefix) + 1:]
