@@ -42,8 +42,8 @@ from typing import Literal
 import numpy as np
 
 from pdlor.control._fast import all_finite, rotvec_to_matrix
+from pdlor.control._fast import matrix_to_rotvec as _rotvec_of
 from pdlor.errors import ConfigError, LimitViolation
-from pdlor.geometry import matrix_to_rotvec
 
 Vec6 = tuple[float, float, float, float, float, float]
 
@@ -162,7 +162,7 @@ def _check_pose(name: str, T: object) -> np.ndarray:
         T = np.asarray(T, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise LimitViolation(f"{name}: not numeric") from e
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not all_finite(T):
         raise LimitViolation(f"{name}: expected a finite 4x4 matrix, got shape {T.shape}")
     # R^T R = I and det R > 0, in scalar arithmetic (runs every tick via set_reference).
     (a, b, c), (d, e, f), (g, h, i) = T[:3, :3].tolist()
@@ -258,12 +258,13 @@ class AdmittanceController:
         T_cmd = self.command()
         if self.cfg.offset_axes == "base":
             self._x[:3] = T_cmd[:3, 3] - T_new[:3, 3]
-            self._x[3:] = matrix_to_rotvec(T_cmd[:3, :3] @ T_new[:3, :3].T)
+            self._x[3:] = _rotvec_of(T_cmd[:3, :3] @ T_new[:3, :3].T)
         else:
-            T_rel = np.linalg.inv(T_new) @ T_cmd
-            R_turn = T_new[:3, :3].T @ self._T_ref[:3, :3]
-            self._x[:3] = T_rel[:3, 3]
-            self._x[3:] = matrix_to_rotvec(T_rel[:3, :3])
+            # T_new^-1 T_cmd of rigid transforms (both checked proper rotations)
+            Rt = T_new[:3, :3].T
+            R_turn = Rt @ self._T_ref[:3, :3]
+            self._x[:3] = Rt @ (T_cmd[:3, 3] - T_new[:3, 3])
+            self._x[3:] = _rotvec_of(Rt @ T_cmd[:3, :3])
             self._v[:3] = R_turn @ self._v[:3]
             self._v[3:] = R_turn @ self._v[3:]
         self._T_ref = T_new

@@ -137,6 +137,10 @@ class PipelineOutput:
     """Processed external wrench at the control point (6,)."""
 
 
+_NAN6 = np.full(6, np.nan)
+_NAN6.flags.writeable = False
+
+
 def _step_toward(T_from: np.ndarray, T_to: np.ndarray, max_m: float, max_rad: float) -> np.ndarray:
     """T_from moved toward T_to by at most max_m and max_rad (base frame)."""
     out = T_to.copy()
@@ -342,7 +346,8 @@ class ControlPipeline:
         """One control period. ``arm_state``: an ArmState (q_rad, dq_rad_s, safety_mode);
         ``wrench_ft``: the raw sensor Wrench (or a (6,) array) in the ft_sensor frame."""
         dt = self.cfg.control_dt_s
-        q_meas = np.asarray(getattr(arm_state, "q_rad", np.full(6, np.nan)), dtype=np.float64)
+        q_meas = getattr(arm_state, "q_rad", None)
+        q_meas = _NAN6 if q_meas is None else np.asarray(q_meas, dtype=np.float64)
         state_ok = q_meas.shape == (6,) and all_finite(q_meas)
         if not self._initialized:
             if not state_ok:
@@ -362,7 +367,7 @@ class ControlPipeline:
             w_ctrl = self.wrench.process(w_raw, R_base_ft, dt)
             w_check = self.wrench.external_ft
         else:
-            w_check = np.full(6, np.nan)
+            w_check = _NAN6
         # 2. safety
         verdict = self.safety.check(arm_state, w_check, now_s)
         if verdict.decelerate:

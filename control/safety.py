@@ -68,6 +68,9 @@ Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
 
 
+_NAN6 = np.full(6, np.nan)
+_NAN6.flags.writeable = False
+
 class ForwardKinematics(Protocol):
     def fk(self, q_rad: np.ndarray, frame: str = "tool0") -> np.ndarray: ...
 
@@ -418,7 +421,8 @@ class SafetySupervisor:
         """Evaluate every rule for this tick. ``arm_state`` needs ``q_rad`` and ``dq_rad_s``
         (and optionally ``safety_mode``); ``wrench`` is the compensated external wrench
         [N; N*m] (None skips the force rules). Never raises for bad values: they stop."""
-        q = np.asarray(getattr(arm_state, "q_rad", np.full(6, np.nan)), dtype=np.float64)
+        q = getattr(arm_state, "q_rad", None)
+        q = _NAN6 if q is None else np.asarray(q, dtype=np.float64)
         dq_raw = getattr(arm_state, "dq_rad_s", None)
         dq = None if dq_raw is None else np.asarray(dq_raw, dtype=np.float64)
         w = None if wrench is None else np.asarray(wrench, dtype=np.float64)

@@ -154,6 +154,7 @@ class UR10Kinematics:
             add(f"peg{i}", _xyz_rpy_matrix((x, y, self.tool.flange_offset_m + self.tool.peg_length_m)))
         self.model = model
         self.data = model.createData()
+        self._damp_eye: dict[float, np.ndarray] = {}
         self._base_id = model.getFrameId("base")
         self._ids = {f.name: i for i, f in enumerate(model.frames)}
         self.q_min_rad = np.array(model.lowerPositionLimit)
@@ -232,7 +233,9 @@ class UR10Kinematics:
         q = np.minimum(np.maximum(np.asarray(q0_rad, dtype=np.float64), self.q_min_rad), self.q_max_rad)
         model, data = self.model, self.data
         tol_m2, tol_rad2 = tol_m * tol_m, tol_rad * tol_rad
-        damp_eye = damping * np.eye(6)
+        damp_eye = self._damp_eye.get(damping)
+        if damp_eye is None:
+            damp_eye = self._damp_eye[damping] = damping * np.eye(6)
         local = pin.ReferenceFrame.LOCAL
         err = np.full(6, np.inf)
         for it in range(1, max_iter + 1):
