@@ -524,6 +524,7 @@ class Daemon:
         period = 1.0 / self.cfg.rate_hz
         spin = self.cfg.spin_s
         clock = time.perf_counter
+        yield_cpu = getattr(os, "sched_yield", None) or (lambda: None)
         # Everything allocated so far (models, worlds, sessions) lives for the whole run: move it
         # out of the collector's reach, so a full collection never scans it inside a tick.
         gc.collect()
@@ -552,8 +553,11 @@ class Daemon:
             remaining = deadline - clock() - spin
             if remaining > 0:
                 time.sleep(remaining)
+            # Spin to the deadline: the CPU stays awake (a halted vCPU wakes late and runs the
+            # next tick on cold caches), and sched_yield releases the GIL, so Zenoh's callback
+            # threads deliver commands meanwhile instead of waiting for the switch interval.
             while clock() < deadline:
-                pass
+                yield_cpu()
         if self._camera_thread is not None:
             self._camera_thread.join(timeout=2.0)
         self._stop_camera_node()
