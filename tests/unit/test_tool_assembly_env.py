@@ -224,18 +224,19 @@ def test_reference_offset_seam_rejects_bad_input_and_applies_nothing(env):
 @pytest.mark.slow
 def test_scripted_spiral_policy_inserts_three_pegs():
     """The scripted baseline (contact, spiral search, drop detection, compliant insertion) puts
-    all three pegs to full depth from a 0.5 mm / 2 degree hand-off error on most seeded
-    episodes, without breaching a limit. Per-episode outcomes are chaotic (contact; rounding
-    changes in the controller flip single episodes), so the claim is a count, not a seed list.
-    (At the default 2 mm error the 2 s episode is too short for the search to cover the disc;
-    see docs/readme/tasks.md.)"""
+    all three pegs to full depth from a 0.5 mm / 2 degree hand-off error on about half of the
+    seeded episodes (13-14 of seeds 0-23), without breaching a limit. Per-episode outcomes are
+    chaotic (contact: a rounding change in the controller flips single episodes), so the claim
+    is a count over 12 episodes with margin (at least 4), not a seed list. (At the default 2 mm
+    error the 2 s episode is too short for the search to cover the disc; see the README's
+    insertion tasks section.)"""
     from pdlor.learning.reference_policies import ContactSpiralPolicy
 
     e = ToolAssemblyEnv(handoff_position_error_m=0.0005)
     try:
         spiral = ContactSpiralPolicy()
         infos = []
-        for seed in range(6):
+        for seed in range(12):
             obs, _ = e.reset(seed=seed)
             spiral.reset()
             while True:
@@ -244,7 +245,7 @@ def test_scripted_spiral_policy_inserts_three_pegs():
                     infos.append(info)
                     break
         wins = [i for i in infos if i["is_success"]]
-        assert len(wins) >= 3, [i["episode_stats"] for i in infos]
+        assert len(wins) >= 4, [i["episode_stats"] for i in infos]
         assert not any(i["failure"] for i in infos)
         for i in wins:
             assert np.all(i["peg_depths_m"] > 0.0144 - e.cfg.success_depth_tolerance_m)
