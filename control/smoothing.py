@@ -23,7 +23,7 @@ configured joint speed, acceleration and jerk limits.
   construction. Measured lag on admittance streams (UR10 limits below, dt 2 ms):
   ~0.04 mrad for a 3 mm, 1 Hz sinusoid, ~0.3 mrad for 10 mm at 2 Hz, ~0.2 mrad after a
   20 N force step through the admittance (whose acceleration steps: infinite jerk), see
-  ``tests/unit/test_smoothing.py`` and ``docs/readme/control.md``.
+  ``tests/unit/test_smoothing.py`` and the README (Compliant control).
 * :meth:`JointSmoother.stop_update` is one cycle of decelerating to zero velocity (velocity
   interface, no synchronisation: every joint brakes as fast as its stop limits allow), for
   the watchdog and protective stops.

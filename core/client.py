@@ -475,10 +475,12 @@ class RobotClient:
                 raise LimitViolation(f"unknown controller {mode!r}; choose position, admittance, pd_force") from None
         return self.command(m.SelectController(int(mode)), wait=wait)
 
-    def reset_protective_stop(self, wait: bool = True) -> m.CommandAck | None:
+    def reset_protective_stop(self, wait: bool = True, timeout_s: float = 10.0) -> m.CommandAck | None:
         """Clear a latched protective (or emergency) stop; with ``wait`` raises SafetyStop if
-        the cause persists."""
-        return self.command(m.ResetProtectiveStop(), wait=wait)
+        the cause persists or the arm refuses. On a UR the daemon also unlocks the controller's
+        own protective stop (dashboard, new control script: seconds, hence ``timeout_s``; the
+        controller refuses within 5 s of the stop)."""
+        return self.command(m.ResetProtectiveStop(), wait=wait, timeout_s=timeout_s)
 
     def emergency_stop(self, reason: str = "", wait: bool = False) -> m.CommandAck | None:
         return self.command(m.EmergencyStop(reason), wait=wait)

@@ -282,6 +282,10 @@ class ControlLoop:
         self._estop = False
         self._device_fault = ""
         self._reset_requested: tuple[str, int] | None = None
+        # A real controller's reset (UR: dashboard unlock + a new control script) takes
+        # seconds: on wall-clock hardware it runs in a worker while the loop keeps ticking.
+        self._async_reset = hw.advance is None
+        self._reset_job: _ArmReset | None = None
         self._last_state: ArmState | None = None
         self._last_wrench = np.zeros(6)
         self._last_out: PipelineOutput | None = None
@@ -467,6 +471,8 @@ class ControlLoop:
         if t == m.MsgType.RESET_PROTECTIVE_STOP:
             if not p.safety.latched and not self._estop:
                 return "nothing to reset"
+            if self._reset_requested is not None:
+                raise LifecycleError("a reset is already in progress")
             self._reset_requested = ("cmd/reset_protective_stop", msg.seq)
             return None  # acknowledged by _finish_reset on this tick
         if t == m.MsgType.EMERGENCY_STOP:
@@ -612,11 +618,7 @@ class ControlLoop:
             self.pipe.feed_watchdog(now)
         reset = self._reset_requested
         if reset is not None and self._has_pstop:
-            try:
-                self._arm.reset_protective_stop()  # type: ignore[attr-defined]
-            except PdlorError as e:
-                log.warning("arm.reset_protective_stop: %s", e)
-            self._fresh = False
+            reset = self._reset_arm(reset, now)
         # 1. read the devices
         if self.hw.advance is None or not self._fresh:
             self._read_devices(now)
@@ -679,6 +681,39 @@ class ControlLoop:
         # 6. publish
         self._publish_tick(publish)
 
+    def _reset_arm(self, reset: tuple[str, int], now_s: float) -> tuple[str, int] | None:
+        """Reset the arm's own protective stop. Returns ``reset`` when this tick may finish the
+        reset, None while a worker is still at it (or after the arm refused: rejected here)."""
+        if not self._async_reset:
+            try:
+                self._arm.reset_protective_stop()  # type: ignore[attr-defined]
+            except PdlorError as e:
+                log.warning("arm.reset_protective_stop: %s", e)
+            self._fresh = False
+            return reset
+        job = self._reset_job
+        if job is None:
+            self._reset_job = _ArmReset(self._arm)
+            return None
+        if not job.done.is_set():
+            return None
+        self._reset_job = None
+        if job.error is not None:
+            self._reset_requested = None
+            why = f"{type(job.error).__name__}: {job.error}"
+            log.warning("arm reset failed: %s", why)
+            self._reject_reset(reset, f"reset refused by the arm: {why}")
+            return None
+        self._fresh = False
+        return reset
+
+    def _reject_reset(self, reset: tuple[str, int], why: str) -> None:
+        self.counters.commands_rejected += 1
+        self.counters.rejected_by_key[reset[0]] += 1
+        self.counters.last_rejected_reason = f"{reset[0]}: {why}"
+        self._publish_ack(m.CommandAck(int(m.MsgType.RESET_PROTECTIVE_STOP), False, reset[1], why,
+                                       stamp_s=self.hw.clock.now_s()))
+
     def _finish_reset(self, reset: tuple[str, int], now_s: float) -> bool:
         """Clear the pipeline's latch if its cause is gone; returns whether still latched."""
         if self.pipe.reset_safety():
@@ -696,11 +731,7 @@ class ControlLoop:
             return False
         why = self.pipe.safety.reason or "cause persists"
         self._arm_protective_stop(why)
-        self.counters.commands_rejected += 1
-        self.counters.rejected_by_key[reset[0]] += 1
-        self.counters.last_rejected_reason = f"{reset[0]}: cause persists: {why}"
-        self._publish_ack(m.CommandAck(int(m.MsgType.RESET_PROTECTIVE_STOP), False, reset[1],
-                                       f"reset refused, the cause persists: {why}", stamp_s=now_s))
+        self._reject_reset(reset, f"reset refused, the cause persists: {why}")
         return True
 
     def _publish_tick(self, streams: bool = True) -> None:
@@ -751,6 +782,25 @@ class ControlLoop:
         wr = m.WrenchMsg(_finite_or_zero(self._last_wrench), _finite_or_zero(w_ctrl), "ft_sensor",
                          self._ctrl_frame, stamp, self._seq["wrench"], self._ctrl_flags)
         return m.StepReply(arm, wr, self.safety_status(stamp), stamp)
+
+
+class _ArmReset:
+    """``arm.reset_protective_stop()`` in a daemon thread; ``done`` is set when it returned
+    (``error``: what it raised)."""
+
+    def __init__(self, arm: Any) -> None:
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self._arm = arm
+        threading.Thread(target=self._run, name="pdlor-arm-reset", daemon=True).start()
+
+    def _run(self) -> None:
+        try:
+            self._arm.reset_protective_stop()
+        except Exception as e:  # noqa: BLE001 - reported as the reset's rejection
+            self.error = e
+        finally:
+            self.done.set()
 
 
 def _finite_or_zero(a: np.ndarray) -> np.ndarray:

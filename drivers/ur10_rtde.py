@@ -347,6 +347,28 @@ class Ur10RtdeArm(Arm):
 
     # ------------------------------------------------------------------ recovery
 
+    def protective_stop(self, reason: str = "protective stop") -> None:
+        """Put the controller into a protective stop (ur_rtde ``triggerProtectiveStop``): the
+        UR's own safety system halts the arm and refuses motion until :meth:`recover`. This is
+        how the daemon's safety supervisor makes its trips show in the arm's safety mode, as on
+        :class:`~pdlor.sim_hardware.devices.SimArm`. Without a control link (inactive, or the
+        controller gone) the arm cannot be commanded anyway: NotConnectedError."""
+        self._require_readable()
+        ctl = self._ctl
+        if ctl is None or not ctl.isConnected():
+            raise NotConnectedError(f"{self.name}: protective stop ({reason}): no RTDE control link")
+        if self._receiver().isProtectiveStopped():
+            return  # already stopped (a second trip while latched)
+        if not self._call(ctl.triggerProtectiveStop):
+            raise SafetyStop(f"{self.name}: the controller did not take the protective stop ({reason})")
+
+    def reset_protective_stop(self) -> None:
+        """The daemon's reset: :meth:`recover` when the controller is protective-stopped,
+        nothing otherwise. Blocks for up to about 6 s (dashboard round trip, new control
+        script), so the daemon calls it off its control thread."""
+        if self._receiver().isProtectiveStopped():
+            self.recover()
+
     def recover(self) -> None:
         """After a protective stop: unlock it through the dashboard and restart the control
         script. Raises SafetyStop if the controller refuses (e.g. within 5 s of the stop)."""

@@ -19,7 +19,7 @@ re-implementation of that script's command loop as described in shared/specs/rtd
 
 The motions run on the simulated arm (``SimArm``): moves and stops through its trapezoid/stop
 generators, servo and Cartesian-speed commands through ``servo_joint`` every 2 ms cycle.
-Approximations (documented in docs/readme/rtde.md): servoJ's lookahead/gain act as a
+Approximations (documented in the README, "UR10 over RTDE", "Approximations"): servoJ's lookahead/gain act as a
 first-order set-point filter with time constant ``lookahead_time * 100 / gain``; force mode is
 a mass-damper admittance along the selected task-frame axes (see :class:`_ForceMode`); stopL
 decelerates in joint space; a command this emulator does not implement stops the script, as

@@ -64,7 +64,7 @@ Differences from the in-process backend (the two are not bit-identical):
   bounces on the tool face (a ~19 Hz limit cycle, impacts growing to 30-40 N) and hits the torque
   limit about 0.1 s after the first contact; at 100 face contact follows the in-process force
   trace for the whole episode but the arm rings laterally (several N of payload inertia) and an
-  aligned insertion fails in the holes; 10 does both (figures in docs/readme/tasks.md).
+  aligned insertion fails in the holes; 10 does both (figures in the README, Assembly tasks, Backends).
 
 Spawned daemon: ``spawn=True`` (default when no endpoint is given) runs ``python -m pdlor.cli
 daemon --config <generated TOML>`` (:func:`daemon_config_toml`) on a free loopback port and stops
@@ -190,7 +190,7 @@ def daemon_config_toml(cfg: ToolAssemblyConfig, robot_id: str = "ur10",
     acceleration / jerk limits (10-15 rad/s^2, 1000-1500 rad/s^3; joint speed limits kept): the
     in-process task drives the cell with the admittance command itself, and with the UR10's limits
     in the loop the task's admittance (2 kg virtual mass) bounces on the tool face; see
-    docs/readme/tasks.md for what 1, 10 and 100 do."""
+    the README (Assembly tasks, Backends) for what 1, 10 and 100 do."""
     if not (arm_limits_scale >= 1.0 and np.isfinite(arm_limits_scale)):
         raise ConfigError(f"arm_limits_scale must be >= 1, got {arm_limits_scale!r}")
     sim = daemon_sim_config(cfg)

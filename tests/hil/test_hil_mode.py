@@ -34,6 +34,8 @@ from pdlor import messages as m
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
 
 SIM_ID = "hil-cell"
+UNLOCK_DELAY_S = 2.0
+"""The simulated controller refuses to unlock a protective stop sooner than this (UR: 5 s)."""
 CAM_W, CAM_H = 160, 120
 
 CONFIG = f"""
@@ -141,7 +143,7 @@ def cell() -> Iterator[Cell]:
     # physics wrench (a real board needs ft.zero(); the daemon's pipeline takes its own bias).
     sim = _start(py + ["sim", "robot", "--host", host, "--listen", sim_ep, "--sim-id", SIM_ID,
                        "--config", str(cfg), "--camera-rate-hz", "5", "--ft-gauge-offset", "0", "0", "0", "0",
-                       "0", "0", "--log-level", "INFO"], tmp / "sim.log")
+                       "0", "0", "--unlock-delay-s", str(UNLOCK_DELAY_S), "--log-level", "INFO"], tmp / "sim.log")
     try:
         daemon = _start(py + ["daemon", "--hardware", "hil", "--robot-id", "hilmode", "--listen", d_ep,
                               "--ur-host", host, "--hil-endpoint", sim_ep, "--config", str(cfg)], tmp / "daemon.log")
@@ -271,6 +273,41 @@ def test_camera_frame_through_the_realsense_driver(cell: Cell, truth: GroundTrut
     assert np.max(np.abs(mm - np.round(mm))) < 1e-2
     assert f.color_rgb.std() > 1.0
     assert info["camera"]["renderer"] == "thread"
+
+
+def test_a_daemon_stop_is_the_controllers_protective_stop_and_reset_recovers_it(cell: Cell, truth: GroundTruth) -> None:
+    """The supervisor's stop reaches the UR controller (triggerProtectiveStop over RTDE), and
+    the reset goes through the driver's recover(): the dashboard's unlock, which the controller
+    refuses too soon after the stop, then a new control script; then the arm moves again."""
+    from pdlor.errors import SafetyStop
+
+    with cell.client() as c:
+        q0 = c.wait_state().q_rad
+        c.emergency_stop("hil test", wait=True)
+        t_stop = time.monotonic()
+        deadline = t_stop + 3.0
+        while truth.arm.safety_mode != 3 and time.monotonic() < deadline:  # type: ignore[union-attr]
+            time.sleep(0.01)
+        assert truth.arm.safety_mode == 3, "the simulated controller is not protective-stopped"  # type: ignore[union-attr]
+        st = c.wait_until(lambda s: s.emergency_stop and s.protective_stop, 3.0)
+        with pytest.raises(SafetyStop, match="move_joint refused"):
+            c.move_joint(q0 + 0.05, wait=True)
+        print(f"\nreset tried {time.monotonic() - t_stop:.2f} s after the stop (unlock delay {UNLOCK_DELAY_S} s)")
+        if time.monotonic() - t_stop < UNLOCK_DELAY_S - 0.5:  # else this loaded machine was too slow
+            with pytest.raises(SafetyStop, match="reset refused by the arm.*after occurrence"):
+                c.reset_protective_stop(wait=True)
+            assert c.state().protective_stop and truth.arm.safety_mode == 3  # type: ignore[union-attr]
+        time.sleep(max(0.0, t_stop + UNLOCK_DELAY_S + 0.2 - time.monotonic()))
+        ack = c.reset_protective_stop(wait=True, timeout_s=15.0)
+        assert ack is not None and ack.accepted
+        st = c.wait_until(lambda s: not s.protective_stop and not s.emergency_stop and s.safety_mode == 1, 5.0)
+        assert truth.arm.safety_mode == 1  # type: ignore[union-attr]
+        target = st.q_rad + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.08])
+        c.move_joint(target, wait=True, timeout_s=20.0)  # the new control script moves the physics
+        deadline = time.monotonic() + 3.0
+        while np.max(np.abs(truth.arm.q_rad - target)) > 3e-3 and time.monotonic() < deadline:  # type: ignore[union-attr]
+            time.sleep(0.02)
+        np.testing.assert_allclose(truth.arm.q_rad, target, atol=3e-3)  # type: ignore[union-attr]
 
 
 def test_sigterm_stops_daemon_and_simulator_cleanly(cell: Cell) -> None:

@@ -254,3 +254,95 @@ def test_real_hardware_is_not_built_by_the_sim_factory() -> None:
 
     with pytest.raises(ConfigError, match="build_device_hardware"):
         build_hardware("real", 500.0, False)
+
+
+class _ControllerStoppedArm:
+    """Gives a FakeArm a UR-like protective stop: ``protective_stop`` latches the arm's own
+    safety mode; ``reset_protective_stop`` takes ``reset_s`` (as a dashboard unlock plus a new
+    control script do) and is refused while ``refuse`` is set (UR: within 5 s of the stop)."""
+
+    def __init__(self, arm: object, reset_s: float) -> None:
+        self.arm, self.reset_s, self.refuse = arm, reset_s, False
+        self.stops: list[str] = []
+        self.resets = 0
+
+    def protective_stop(self, reason: str = "") -> None:
+        self.stops.append(reason)
+        self.arm.safety_mode = SafetyMode.PROTECTIVE_STOP  # type: ignore[attr-defined]
+
+    def reset_protective_stop(self) -> None:
+        import time
+
+        from pdlor.errors import SafetyStop
+
+        time.sleep(self.reset_s)
+        self.resets += 1
+        if self.refuse:
+            raise SafetyStop("Cannot unlock protective stop until 5s after occurrence")
+        self.arm.safety_mode = SafetyMode.NORMAL  # type: ignore[attr-defined]
+
+
+def _realtime_loop_with_controller_stop(reset_s: float) -> tuple[ControlLoop, ListSink, _ControllerStoppedArm]:
+    loop, sink = make_loop(lockstep=False)  # wall clock, no world to advance: like real hardware
+    ctl = _ControllerStoppedArm(loop.hw.devices.arm, reset_s)
+    arm = loop.hw.devices.arm
+    arm.protective_stop = ctl.protective_stop  # type: ignore[attr-defined]
+    arm.reset_protective_stop = ctl.reset_protective_stop  # type: ignore[attr-defined]
+    loop._has_pstop = True
+    return loop, sink, ctl
+
+
+def _tick_until(loop: ControlLoop, cond: object, timeout_s: float = 5.0) -> int:
+    import time
+
+    t_end = time.monotonic() + timeout_s
+    n = 0
+    while not cond():  # type: ignore[operator]
+        assert time.monotonic() < t_end, "condition not reached"
+        loop.tick()
+        n += 1
+        time.sleep(0.002)
+    return n
+
+
+def test_a_slow_arm_reset_runs_off_the_loop_and_the_loop_keeps_publishing() -> None:
+    loop, sink, ctl = _realtime_loop_with_controller_stop(reset_s=0.3)
+    loop.submit("cmd/emergency_stop", m.EmergencyStop("test"))
+    run(loop, 2)
+    assert ctl.stops and sink.states[-1].protective_stop
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=4))
+    n_states = len(sink.states)
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=5))  # while the first runs
+    ticks = _tick_until(loop, lambda: any(a.command_type == m.MsgType.RESET_PROTECTIVE_STOP and a.accepted
+                                          for a in sink.acks))
+    # the loop ticked (and published) all along the 0.3 s reset instead of blocking in it
+    assert ticks >= 20 and len(sink.states) - n_states >= ticks
+    assert ctl.resets == 1
+    acks = [a for a in sink.acks if a.command_type == m.MsgType.RESET_PROTECTIVE_STOP]
+    assert [(a.command_seq, a.accepted) for a in acks] == [(5, False), (4, True)]
+    assert "already in progress" in acks[0].reason
+    run(loop, 2)
+    st = sink.states[-1]
+    assert not st.protective_stop and not st.emergency_stop and st.safety_mode == SafetyMode.NORMAL
+    loop.shutdown()
+
+
+def test_an_arm_that_refuses_the_reset_keeps_the_stop_latched_with_its_reason() -> None:
+    loop, sink, ctl = _realtime_loop_with_controller_stop(reset_s=0.01)
+    loop.submit("cmd/emergency_stop", m.EmergencyStop("test"))
+    run(loop, 2)
+    ctl.refuse = True
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=7))
+    _tick_until(loop, lambda: any(a.command_type == m.MsgType.RESET_PROTECTIVE_STOP for a in sink.acks))
+    ack = [a for a in sink.acks if a.command_type == m.MsgType.RESET_PROTECTIVE_STOP][-1]
+    assert not ack.accepted and ack.command_seq == 7 and "5s after occurrence" in ack.reason
+    run(loop, 3)
+    assert sink.states[-1].protective_stop and loop.pipe.safety.latched
+    assert loop.counters.rejected_by_key["cmd/reset_protective_stop"] == 1
+    ctl.refuse = False  # later the controller lets go
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=8))
+    _tick_until(loop, lambda: sink.acks[-1].command_seq == 8)
+    assert sink.acks[-1].accepted
+    run(loop, 2)
+    assert not sink.states[-1].protective_stop
+    loop.shutdown()
