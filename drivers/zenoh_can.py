@@ -20,6 +20,15 @@ Wire format of one frame (one Zenoh sample, little-endian, 23 bytes + data, no p
     u32 arbitration id
     f64 timestamp (sender's time.time(), seconds)
     ... data (0..64 bytes)
+
+A burst (:meth:`ZenohCanBus.send_burst`, a pdlor extension: frames a device sends back to
+back, such as the two frames of an ATI gauge answer) travels as one sample::
+
+    u8  version (2)
+    u8  n (1..255)
+    n x (u8 length L, L bytes: one version-1 frame as above)
+
+Receivers deliver the frames one by one, in order; a malformed burst is dropped whole.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from can import BusABC, CanInitializationError, CanOperationError, Message
 log = logging.getLogger(__name__)
 
 WIRE_VERSION = 1
+BURST_VERSION = 2
 HEADER = struct.Struct("<BBB8sId")
 FLAG_EXTENDED = 0x01
 FLAG_REMOTE = 0x02
@@ -74,6 +84,41 @@ def decode_frame(buf: bytes, channel: Any = None) -> tuple[bytes, Message]:
                   error_state_indicator=bool(flags & FLAG_ESI), dlc=dlc, data=data, channel=channel,
                   is_rx=True, check=False)
     return sender, msg
+
+
+def encode_burst(frames: Sequence[bytes]) -> bytes:
+    """Several encoded frames (:func:`encode_frame`) as one burst sample."""
+    if not 1 <= len(frames) <= 255:
+        raise ValueError(f"a burst carries 1..255 frames, got {len(frames)}")
+    out = bytearray((BURST_VERSION, len(frames)))
+    for f in frames:
+        if len(f) > 255:
+            raise ValueError(f"frame of {len(f)} bytes in a burst")
+        out.append(len(f))
+        out += f
+    return bytes(out)
+
+
+def decode_sample(buf: bytes, channel: Any = None) -> list[tuple[bytes, Message]]:
+    """The frames of one sample (a single frame or a burst); ValueError if malformed."""
+    if not buf or buf[0] != BURST_VERSION:
+        return [decode_frame(buf, channel)]
+    if len(buf) < 2 or buf[1] == 0:
+        raise ValueError("zenoh CAN burst without frames")
+    out = []
+    i = 2
+    for _ in range(buf[1]):
+        if i >= len(buf):
+            raise ValueError("zenoh CAN burst truncated")
+        n = buf[i]
+        frame = buf[i + 1:i + 1 + n]
+        if len(frame) != n:
+            raise ValueError("zenoh CAN burst truncated")
+        out.append(decode_frame(frame, channel))
+        i += 1 + n
+    if i != len(buf):
+        raise ValueError(f"zenoh CAN burst with {len(buf) - i} trailing bytes")
+    return out
 
 
 class ZenohCanBus(BusABC):
@@ -152,10 +197,14 @@ class ZenohCanBus(BusABC):
 
     def _on_sample(self, sample: Any) -> None:
         try:
-            sender, msg = decode_frame(sample.payload.to_bytes(), self._zchannel)
+            frames = decode_sample(sample.payload.to_bytes(), self._zchannel)
         except ValueError:
             self.rx_malformed += 1
             return
+        for sender, msg in frames:
+            self._deliver(sender, msg)
+
+    def _deliver(self, sender: bytes, msg: Message) -> None:
         if sender == self._sender:
             if not self._receive_own or self._own_session:
                 return  # (with an own session, own frames are looped back in send)
@@ -220,6 +269,23 @@ class ZenohCanBus(BusABC):
             raise CanOperationError(f"pdlor_zenoh: send failed: {e}") from e
         if self._receive_own and self._own_session:
             self._enqueue(decode_frame(buf, self._zchannel)[1], own=True)
+
+    def send_burst(self, msgs: Sequence[Message]) -> None:
+        """Send frames that leave back to back as one Zenoh sample (a pdlor extension; the
+        receivers see the same frames, in order, as from :meth:`send` one by one, with one
+        network message and one wake-up instead of ``len(msgs)``)."""
+        if self._closed:
+            raise CanOperationError("pdlor_zenoh: bus is shut down")
+        frames = [encode_frame(m, self._sender) for m in msgs]
+        if not frames:
+            return
+        try:
+            self._pub.put(frames[0] if len(frames) == 1 else encode_burst(frames))
+        except Exception as e:
+            raise CanOperationError(f"pdlor_zenoh: send failed: {e}") from e
+        if self._receive_own and self._own_session:
+            for f in frames:
+                self._enqueue(decode_frame(f, self._zchannel)[1], own=True)
 
     @property
     def peer_connected(self) -> bool:

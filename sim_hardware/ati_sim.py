@@ -227,8 +227,13 @@ class SimAtiNetCanOem:
         if self.answer_delay_s > 0:
             time.sleep(self.answer_delay_s)
         Msg = self._can.Message
-        for aid, data in junk + frames:
-            self.bus.send(Msg(arbitration_id=aid, data=data, is_extended_id=False))
+        msgs = [Msg(arbitration_id=aid, data=data, is_extended_id=False) for aid, data in junk + frames]
+        burst = getattr(self.bus, "send_burst", None)
+        if burst is not None and len(msgs) > 1:
+            burst(msgs)  # pdlor_zenoh: the answer's frames in one sample (same frames, in order)
+        else:
+            for msg in msgs:
+                self.bus.send(msg)
 
     def handle(self, msg: Any) -> None:
         """React to one received frame."""

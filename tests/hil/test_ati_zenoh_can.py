@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from pdlor.drivers.ati_can import AtiCanConfig, AtiCanForceTorque
-from pdlor.drivers.zenoh_can import ZenohCanBus, decode_frame, encode_frame
+from pdlor.drivers.zenoh_can import ZenohCanBus, decode_frame, decode_sample, encode_burst, encode_frame
 from pdlor.errors import DeviceTimeoutError
 
 pytestmark = pytest.mark.hil
@@ -35,6 +35,59 @@ def test_frame_encoding_roundtrip_all_flags():
         decode_frame(b"\x01\x00")
     with pytest.raises(ValueError):
         decode_frame(b"\x09" + encode_frame(r, bytes(8))[1:])
+
+
+def test_burst_encoding_roundtrip_and_malformed_bursts():
+    ms = [can.Message(arbitration_id=0x200 + i, data=bytes([i] * (i + 1)), is_extended_id=False) for i in range(3)]
+    frames = [encode_frame(m, b"ABCDEFGH", timestamp=1.0 + i) for i, m in enumerate(ms)]
+    out = decode_sample(encode_burst(frames))
+    assert [s for s, _ in out] == [b"ABCDEFGH"] * 3
+    assert all(b.equals(m, timestamp_delta=None) for (_, b), m in zip(out, ms, strict=True))
+    assert [b.timestamp for _, b in out] == [1.0, 2.0, 3.0]
+    assert len(decode_sample(frames[0])) == 1  # a plain frame is a sample of one
+    burst = encode_burst(frames)
+    for bad in (burst[:-1], burst + b"\x00", b"\x02\x00", b"\x02", burst[:2] + b"\x05" + burst[3:]):
+        with pytest.raises(ValueError):
+            decode_sample(bad)
+    with pytest.raises(ValueError):
+        encode_burst([])
+
+
+def test_a_burst_arrives_as_its_frames_in_order_and_a_bad_one_is_counted(tcp_port):
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    ch = uuid.uuid4().hex
+    a = can.Bus(interface="pdlor_zenoh", channel=ch, listen=[ep], ignore_config=True)
+    b = can.Bus(interface="pdlor_zenoh", channel=ch, connect=[ep], wait_for_peer_s=10.0, ignore_config=True)
+    try:
+        deadline = time.monotonic() + 10.0
+        while not a.peer_connected:
+            assert time.monotonic() < deadline, "a never saw b"
+            time.sleep(0.005)
+        for k in range(10):
+            a.send_burst([can.Message(arbitration_id=0x201, data=bytes([k, i]), is_extended_id=False)
+                          for i in range(2)])
+        got = [b.recv(2.0) for _ in range(20)]
+        assert None not in got
+        assert [tuple(m.data) for m in got] == [(k, i) for k in range(10) for i in range(2)]
+        # a truncated burst on the channel's key is dropped whole and counted (by a: the raw
+        # session connects to a's endpoint)
+        with zenoh.open(_peer_config(ep)) as s:
+            deadline = time.monotonic() + 5.0
+            while a.rx_malformed == 0 and time.monotonic() < deadline:  # until routes are up
+                s.put(f"pdlor/can/{ch}", encode_burst([encode_frame(got[0], bytes(8))])[:-1])
+                time.sleep(0.05)
+        assert a.rx_malformed >= 1 and a.recv(0.1) is None
+    finally:
+        b.shutdown()
+        a.shutdown()
+
+
+def _peer_config(connect: str):  # noqa: ANN202 - zenoh.Config
+    from pdlor.transport import zenoh_config
+
+    return zenoh_config(connect=[connect])
 
 
 def test_two_buses_exchange_frames_and_drop_their_own(tcp_port):
