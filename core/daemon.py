@@ -623,6 +623,8 @@ class Daemon:
         self._frames_published += 1
 
     def _run_lockstep(self) -> None:
+        gc.collect()
+        gc.freeze()  # as in realtime: long-lived objects out of the collector's scans
         while not self._stop.is_set():
             try:
                 query = self._steps.get(timeout=0.1)
