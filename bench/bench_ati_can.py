@@ -79,6 +79,8 @@ def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--polls", type=int, default=5000)
     p.add_argument("--paced-s", type=float, default=5.0)
+    p.add_argument("--busy-poll-s", type=float, default=0.0,
+                   help="pdlor_zenoh bus option busy_poll_s of the driver's bus (0: block at once)")
     a = p.parse_args()
 
     ch = uuid.uuid4().hex
@@ -104,12 +106,14 @@ def main() -> int:
     try:
         assert json.loads(proc.stdout.readline())["ready"]
         cfg = AtiCanConfig(interface="pdlor_zenoh", channel=ch, read_timeout_s=0.05,
-                           bus_options={"connect": [ep], "wait_for_peer_s": 10.0, "ignore_config": True})
+                           bus_options={"connect": [ep], "wait_for_peer_s": 10.0, "ignore_config": True,
+                                        "busy_poll_s": a.busy_poll_s})
         d = AtiCanForceTorque(cfg)
         d.configure()
         lat = back_to_back(d, a.polls)
         t_b2b = d.timeouts
-        report("pdlor_zenoh, 2 processes", lat, *paced(d, a.paced_s))
+        report("pdlor_zenoh, 2 processes" + (f", busy poll {a.busy_poll_s * 1e6:.0f} us" if a.busy_poll_s else ""),
+               lat, *paced(d, a.paced_s))
         print(f"{'':28} back-to-back timeouts (50 ms): {t_b2b}")
         d.shutdown()
     finally:

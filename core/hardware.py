@@ -345,8 +345,10 @@ def _hil_devices(cfg: HardwareConfig, camera: bool, camera_rate_hz: float, confi
         closers.append(sim.stop)
         info["hil"]["sim_pid"] = sim.proc.pid
     try:
+        # of [hardware.ft] bus_options only busy_poll_s applies (the endpoint is the simulator's)
         bus = can.Bus(interface="pdlor_zenoh", channel=cfg.ft.channel, connect=[h.endpoint],
-                      wait_for_peer_s=h.connect_timeout_s, ignore_config=True)
+                      wait_for_peer_s=h.connect_timeout_s, ignore_config=True,
+                      busy_poll_s=float(dict(cfg.ft.bus_options or {}).get("busy_poll_s", 0.0)))
     except can.CanError as e:
         raise NotConnectedError(f"hil: no robot simulator on CAN channel {cfg.ft.channel!r} via {h.endpoint} "
                                 f"({e}); start `pdlor sim robot --listen {h.endpoint}` or use --hil-spawn") from e

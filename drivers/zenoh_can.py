@@ -57,6 +57,7 @@ FLAG_FD = 0x08
 FLAG_BRS = 0x10
 FLAG_ESI = 0x20
 DEFAULT_KEY_PREFIX = "pdlor/can"
+_yield = getattr(os, "sched_yield", None) or (lambda: time.sleep(0))
 
 
 def encode_frame(msg: Message, sender: bytes, timestamp: float | None = None) -> bytes:
@@ -138,12 +139,17 @@ class ZenohCanBus(BusABC):
         channel is reachable in another session (0: don't wait; with a shared ``session`` a
         bus in the same session counts). Raises CanInitializationError on expiry.
     :param shared_memory: Zenoh shared-memory transport (loopback only).
+    :param busy_poll_s: :meth:`recv` polls the receive queue (yielding the CPU and the GIL
+        between polls) for up to this long before it blocks, like Linux's ``SO_BUSY_POLL``: a
+        thread that sleeps on a virtual machine's halted CPU wakes tens to hundreds of
+        microseconds late. Costs CPU while waiting; 0 (default) blocks at once.
     """
 
     def __init__(self, channel: Any = "can0", can_filters: Any = None, *, listen: Sequence[str] = (),
                  connect: Sequence[str] = (), session: Any = None, key_prefix: str = DEFAULT_KEY_PREFIX,
                  receive_own_messages: bool = False, rx_queue_size: int = 100_000,
-                 wait_for_peer_s: float = 0.0, shared_memory: bool = False, **kwargs: Any) -> None:
+                 wait_for_peer_s: float = 0.0, shared_memory: bool = False, busy_poll_s: float = 0.0,
+                 **kwargs: Any) -> None:
         try:
             import zenoh
         except ImportError as e:
@@ -154,6 +160,10 @@ class ZenohCanBus(BusABC):
             listen = [listen]
         if isinstance(connect, str):
             connect = [connect]
+        busy_poll_s = float(busy_poll_s)
+        if not 0.0 <= busy_poll_s <= 0.1:
+            raise CanInitializationError(f"pdlor_zenoh: busy_poll_s must be in [0, 0.1] s, got {busy_poll_s}")
+        self._busy_poll_s = busy_poll_s
         self._zchannel = str(channel)
         self._key = f"{key_prefix}/{self._zchannel}"
         self._sender = os.urandom(8)
@@ -251,6 +261,8 @@ class ZenohCanBus(BusABC):
         try:
             if timeout is not None and timeout <= 0:
                 msg = self._rx.get_nowait()
+            elif self._busy_poll_s > 0:
+                msg = self._busy_get(timeout)
             else:
                 msg = self._rx.get(timeout=timeout)
         except queue.Empty:
@@ -258,6 +270,24 @@ class ZenohCanBus(BusABC):
         if msg is None:  # wake-up sentinel from shutdown
             raise CanOperationError("pdlor_zenoh: bus is shut down")
         return msg, False
+
+    def _busy_get(self, timeout: float | None) -> Message | None:
+        q = self._rx
+        clock = time.perf_counter
+        t0 = clock()
+        spin = self._busy_poll_s if timeout is None else min(self._busy_poll_s, timeout)
+        end = t0 + spin
+        while True:
+            try:
+                return q.get_nowait()
+            except queue.Empty:
+                if clock() >= end:
+                    break
+                _yield()
+        rest = None if timeout is None else timeout - (clock() - t0)
+        if rest is not None and rest <= 0:
+            raise queue.Empty
+        return q.get(timeout=rest)
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
         if self._closed:

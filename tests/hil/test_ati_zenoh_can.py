@@ -14,7 +14,13 @@ import numpy as np
 import pytest
 
 from pdlor.drivers.ati_can import AtiCanConfig, AtiCanForceTorque
-from pdlor.drivers.zenoh_can import ZenohCanBus, decode_frame, decode_sample, encode_burst, encode_frame
+from pdlor.drivers.zenoh_can import (
+    ZenohCanBus,
+    decode_frame,
+    decode_sample,
+    encode_burst,
+    encode_frame,
+)
 from pdlor.errors import DeviceTimeoutError
 
 pytestmark = pytest.mark.hil
@@ -149,6 +155,33 @@ def test_receive_handler_gets_frames_instead_of_the_queue(tcp_port):
         a.send(can.Message(arbitration_id=0x201, data=b"\x07", is_extended_id=False))
         m = b.recv(5.0)
         assert m is not None and m.arbitration_id == 0x201  # back to queueing
+    finally:
+        b.shutdown()
+        a.shutdown()
+
+
+def test_busy_poll_receives_in_order_times_out_and_rejects_bad_values(tcp_port):
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    ch = uuid.uuid4().hex
+    with pytest.raises(can.CanInitializationError, match="busy_poll_s"):
+        ZenohCanBus(ch, listen=[ep], busy_poll_s=-1.0)
+    a = can.Bus(interface="pdlor_zenoh", channel=ch, listen=[ep], ignore_config=True)
+    b = can.Bus(interface="pdlor_zenoh", channel=ch, connect=[ep], wait_for_peer_s=10.0, ignore_config=True,
+                busy_poll_s=0.002)
+    try:
+        deadline = time.monotonic() + 10.0
+        while not a.peer_connected:
+            assert time.monotonic() < deadline, "a never saw b"
+            time.sleep(0.005)
+        for i in range(20):
+            a.send(can.Message(arbitration_id=0x210, data=bytes([i]), is_extended_id=False))
+        got = [b.recv(2.0) for _ in range(20)]
+        assert None not in got and [m.data[0] for m in got] == list(range(20))
+        for timeout in (0.001, 0.03):  # shorter than the busy poll, and longer (then blocking)
+            t0 = time.perf_counter()
+            assert b.recv(timeout) is None
+            assert time.perf_counter() - t0 >= timeout * 0.9
+        assert b.recv(0) is None
     finally:
         b.shutdown()
         a.shutdown()
