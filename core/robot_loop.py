@@ -618,7 +618,7 @@ class ControlLoop:
             self.pipe.feed_watchdog(now)
         reset = self._reset_requested
         if reset is not None and self._has_pstop:
-            reset = self._reset_arm(reset, now)
+            reset = self._reset_arm(reset)
         # 1. read the devices
         if self.hw.advance is None or not self._fresh:
             self._read_devices(now)
@@ -681,7 +681,7 @@ class ControlLoop:
         # 6. publish
         self._publish_tick(publish)
 
-    def _reset_arm(self, reset: tuple[str, int], now_s: float) -> tuple[str, int] | None:
+    def _reset_arm(self, reset: tuple[str, int]) -> tuple[str, int] | None:
         """Reset the arm's own protective stop. Returns ``reset`` when this tick may finish the
         reset, None while a worker is still at it (or after the arm refused: rejected here)."""
         if not self._async_reset:
