@@ -290,15 +290,7 @@ class ZenohCanBus(BusABC):
         return q.get(timeout=rest)
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
-        if self._closed:
-            raise CanOperationError("pdlor_zenoh: bus is shut down")
-        buf = encode_frame(msg, self._sender)
-        try:
-            self._pub.put(buf)
-        except Exception as e:
-            raise CanOperationError(f"pdlor_zenoh: send failed: {e}") from e
-        if self._receive_own and self._own_session:
-            self._enqueue(decode_frame(buf, self._zchannel)[1], own=True)
+        self.send_burst([msg])  # one frame travels as a plain version-1 sample
 
     def send_burst(self, msgs: Sequence[Message]) -> None:
         """Send frames that leave back to back as one Zenoh sample (a pdlor extension; the
