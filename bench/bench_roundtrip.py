@@ -2,8 +2,9 @@
 
 Measured, all on one host, p50/p99 over ``--n`` rounds:
 
-* ``command one-way``: client stamps a servo command with CLOCK_MONOTONIC, the daemon's Zenoh
-  callback receives and decodes it (daemon's own statistic, info ``command_latency``).
+* ``command one-way``: client stamps a servo command with CLOCK_MONOTONIC, the daemon's loop
+  takes it from Zenoh's queue at the start of its next tick (daemon's own statistic, info
+  ``command_latency``; so it includes the wait for that tick, 0-2 ms);
 * ``state -> command -> ack``: the client receives arm state N, answers with a command, and
   waits for the daemon's acknowledgement, which the loop publishes when it applies the command
   at the start of its next tick. This is what a policy sees; it includes the wait for the next
@@ -62,7 +63,7 @@ def main() -> None:
             c.info()
             q_rtt.append(time.perf_counter() - t)
     print(f"pdlor daemon ({a.hardware}, realtime 500 Hz) <-> client over Zenoh on 127.0.0.1")
-    print(f"  command one-way (client put -> daemon callback): p50 {one_way['p50_us']:.0f} us  "
+    print(f"  command one-way (client put -> taken at the next tick): p50 {one_way['p50_us']:.0f} us  "
           f"p99 {one_way['p99_us']:.0f} us  (n={one_way['samples']})")
     print(f"  state -> command -> ack (includes the wait for the next tick): {pct(rtt)}")
     print(f"  info query get/reply:                                    {pct(q_rtt)}")

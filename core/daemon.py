@@ -270,11 +270,13 @@ class Daemon:
         self._hw: Hardware | None = None
         self._session: Any = None
         self._decls: list[Any] = []
+        self._cmd_sub: Any = None
         self._sink: ZenohSink | None = None
         self.loop: ControlLoop | None = None
         self.stats = LoopStats(cfg.stats_window)
         self.cmd_latency = LoopStats(4096)
-        """Command arrival latency (client stamp -> daemon callback), same-host clients only."""
+        """Command latency, client stamp -> the daemon takes the command (realtime: at the start of
+        the next tick; lockstep: Zenoh's callback), same-host clients only."""
         self._pipeline_cfg = pipeline_cfg
         self._sim_cfg = sim_cfg
         self._world_lock = threading.RLock()
@@ -303,7 +305,20 @@ class Daemon:
             self.loop.start()
             s = self._session
             k = self.keys
-            self._decls.append(s.declare_subscriber(k.commands_wildcard, self._on_command))
+            if self.lockstep:
+                self._decls.append(s.declare_subscriber(k.commands_wildcard, self._on_command))
+            else:
+                # Realtime: commands wait in Zenoh's own FIFO (no Python, no GIL on Zenoh's
+                # threads) and the loop takes them at the start of each tick. A Python callback
+                # would take the GIL while the loop spins to its deadline and start the tick
+                # late. A full FIFO holds Zenoh's receiver back (nothing is dropped) until
+                # the next tick empties it; in lockstep no tick may come, so a callback queues.
+                import zenoh
+
+                self._cmd_sub = s.declare_subscriber(
+                    k.commands_wildcard, zenoh.handlers.FifoChannel(self.loop.cfg.command_queue_size))
+                self._decls.append(self._cmd_sub)
+                self.loop.inbox = self._poll_commands
             self._decls.append(s.declare_queryable(k.info, self._on_info))
             self._decls.append(s.declare_queryable(k.step, self._on_step))
             self._decls.append(s.declare_queryable(k.reset, self._on_reset))
@@ -344,6 +359,19 @@ class Daemon:
         self._stop.set()
 
     # ------------------------------------------------------------------ zenoh callbacks
+    def _poll_commands(self) -> None:
+        """The loop's inbox (realtime): every command that arrived since the last tick."""
+        sub = self._cmd_sub
+        while True:
+            try:
+                sample = sub.try_recv()
+            except Exception as e:  # noqa: BLE001 - undeclared at shutdown, or a closed session
+                log.debug("command subscriber: %s", e)
+                return
+            if sample is None:
+                return
+            self._on_command(sample)
+
     def _on_command(self, sample: Any) -> None:
         loop = self.loop
         if loop is None:

@@ -301,6 +301,9 @@ class ControlLoop:
         self._ctrl_flags = 0x0002 if pcfg.wrench.output_axes == "base" else 0
         self.started = False
         self.stopped = False
+        self.inbox: Callable[[], None] | None = None
+        """Called on the loop's thread at the start of every tick, before the queue is drained:
+        a transport that buffers commands itself hands them over here (:meth:`submit`)."""
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -613,6 +616,8 @@ class ControlLoop:
         state is published and is the next tick's input: nothing else moves the world); on
         real hardware they are read at the start of the tick."""
         now = self.hw.clock.now_s()
+        if self.inbox is not None:
+            self.inbox()
         self._drain(now)
         if feed_watchdog and self.pipe.safety.watchdog_age_s(now) is not None:
             self.pipe.feed_watchdog(now)
