@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import tempfile
 import threading
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -317,18 +318,81 @@ def _tool_urdf(cfg: SimWorldConfig) -> str:
     return s
 
 
-def _arm_urdf(cfg: SimWorldConfig) -> Path:
+FRAME_ONLY_LINKS = ("world", "base", "ee_link", "tool0")
+"""Links of the UR10 URDF that are only frames (no mass; ``ee_link``'s 1 cm collision cube lies
+inside the F/T sensor). The physics model leaves them out: every link of a PyBullet multibody,
+fixed or not, costs time in each step (these four were about a fifth of the arm's step). Their
+children hang on their parents with the composed origin, and :meth:`SimWorld.link_pose_b`
+still answers for them. Pinocchio keeps them all."""
+
+
+def _origin(el: ET.Element | None) -> np.ndarray:
+    if el is None:
+        return np.eye(4)
+    xyz = tuple(float(v) for v in el.get("xyz", "0 0 0").split())
+    rpy = tuple(float(v) for v in el.get("rpy", "0 0 0").split())
+    return rpy_matrix(xyz, rpy)
+
+
+def _lean_urdf(text: str, drop: tuple[str, ...] = FRAME_ONLY_LINKS) -> tuple[str, dict[str, tuple[str, np.ndarray]]]:
+    """``text`` without the links ``drop`` (and their joints); returns the URDF and, per dropped
+    link, ``(parent link, T_parent_link)``. A dropped root must have one fixed child joint with
+    an identity origin (the URDF's ``world``): its child becomes the root."""
+    root = ET.fromstring(text)
+    joints = root.findall("joint")
+    links = {el.get("name"): el for el in root.findall("link")}
+    frames: dict[str, tuple[str, np.ndarray]] = {}
+    for name in drop:
+        if name not in links:
+            continue
+        j_in = next((j for j in joints if j.find("child").get("link") == name), None)  # type: ignore[union-attr]
+        j_out = [j for j in joints if j.find("parent").get("link") == name]  # type: ignore[union-attr]
+        if j_in is None:  # the root
+            if len(j_out) != 1 or j_out[0].get("type") != "fixed" or \
+                    not np.allclose(_origin(j_out[0].find("origin")), np.eye(4), atol=1e-12):
+                raise ConfigError(f"URDF root {name!r} is not a bare frame with one fixed child")
+            root.remove(j_out[0])
+            joints.remove(j_out[0])
+        else:
+            if j_in.get("type") != "fixed":
+                raise ConfigError(f"URDF link {name!r}: its joint is not fixed; it cannot be left out")
+            parent = j_in.find("parent").get("link")  # type: ignore[union-attr]
+            T_pl = _origin(j_in.find("origin"))
+            frames[name] = (parent, T_pl)
+            for j in j_out:
+                T = T_pl @ _origin(j.find("origin"))
+                o = j.find("origin")
+                if o is None:
+                    o = ET.SubElement(j, "origin")
+                r, pch, y = pb.getEulerFromQuaternion(matrix_to_quat(T[:3, :3]).tolist())
+                o.set("xyz", " ".join(f"{v:.17g}" for v in T[:3, 3]))
+                o.set("rpy", f"{r:.17g} {pch:.17g} {y:.17g}")
+                j.find("parent").set("link", parent)  # type: ignore[union-attr]
+            root.remove(j_in)
+            joints.remove(j_in)
+        root.remove(links.pop(name))
+    # a frame dropped below another dropped frame hangs on the kept ancestor
+    for name, (parent, T) in list(frames.items()):
+        while parent in frames:
+            parent, T = frames[parent][0], frames[parent][1] @ T
+        frames[name] = (parent, T)
+    return ET.tostring(root, encoding="unicode"), frames
+
+
+def _arm_urdf(cfg: SimWorldConfig) -> tuple[Path, dict[str, tuple[str, np.ndarray]]]:
+    """The physics model's URDF (UR10 + tool, frame-only links left out) and the left-out
+    frames (see :data:`FRAME_ONLY_LINKS`)."""
     text = resolved_urdf_path().read_text()
     end = text.rfind("</robot>")
     if end < 0:
         raise ConfigError("UR10 URDF has no </robot> tag")
-    text = text[:end] + _tool_urdf(cfg) + text[end:]
+    text, frames = _lean_urdf(text[:end] + _tool_urdf(cfg) + text[end:])
     out = Path(tempfile.gettempdir()) / f"pdlor_ur10_tool_{abs(hash(text))}.urdf"
     if not out.exists() or out.read_text() != text:
         tmp = out.with_suffix(f".{threading.get_ident()}.tmp")
         tmp.write_text(text)
         tmp.replace(out)
-    return out
+    return out, frames
 
 
 @dataclass(frozen=True)
@@ -418,7 +482,8 @@ class SimWorld:
         self.floor_id = pb.createMultiBody(0.0, col, vis, basePosition=[0, 0, fz], physicsClientId=cid)
 
         # Arm with the tool chain.
-        self.arm_id = pb.loadURDF(str(_arm_urdf(cfg)), basePosition=[0, 0, 0], useFixedBase=True,
+        urdf, self._frame_links = _arm_urdf(cfg)
+        self.arm_id = pb.loadURDF(str(urdf), basePosition=[0, 0, 0], useFixedBase=True,
                                   flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
         link_index: dict[str, int] = {}
         joint_index: dict[str, int] = {}
@@ -427,8 +492,10 @@ class SimWorld:
             joint_index[info[1].decode()] = j
             link_index[info[12].decode()] = j
         self.link_index = link_index
+        self._root_link = pb.getBodyInfo(self.arm_id, physicsClientId=cid)[0].decode()
+        di = pb.getDynamicsInfo(self.arm_id, -1, physicsClientId=cid)
+        self._T_root_inertial_inv = np.linalg.inv(_pose_matrix(di[3], di[4]))
         self.joint_ids = [joint_index[n] for n in JOINT_NAMES]
-        self.tool0_link = link_index["tool0"]
         self.ft_joint = joint_index["ft_sensor_joint"]
         self.flange_link = link_index["end_flange"]
         self.peg_links = [link_index[f"peg{i}"] for i in range(self.kinematics.n_pegs)]
@@ -715,6 +782,13 @@ class SimWorld:
         """PyBullet's pose of an arm link frame (URDF link frame), in base: ``T_base_link``."""
         with self.lock:
             self._check_open()
+            if isinstance(link, str) and link in self._frame_links:
+                parent, T_parent_link = self._frame_links[link]
+                return self.link_pose_b(parent) @ T_parent_link
+            if link == self._root_link or link == -1:
+                # PyBullet places a multibody's base at its inertial frame
+                pos, orn = pb.getBasePositionAndOrientation(self.arm_id, physicsClientId=self.cid)
+                return T_BASE_WORLD @ _pose_matrix(pos, orn) @ self._T_root_inertial_inv
             li = self.link_index[link] if isinstance(link, str) else link
             st = pb.getLinkState(self.arm_id, li, computeForwardKinematics=True, physicsClientId=self.cid)
             return T_BASE_WORLD @ _pose_matrix(st[4], st[5])
