@@ -360,9 +360,14 @@ class Daemon:
 
     # ------------------------------------------------------------------ zenoh callbacks
     def _poll_commands(self) -> None:
-        """The loop's inbox (realtime): every command that arrived since the last tick."""
+        """The loop's inbox (realtime): the commands that arrived since the last tick, at most
+        ``command_queue_size`` (the loop's queue, drained every tick, never overflows; the rest
+        waits in the FIFO for the next tick)."""
         sub = self._cmd_sub
-        while True:
+        loop = self.loop
+        if loop is None:
+            return
+        for _ in range(loop.cfg.command_queue_size):
             try:
                 sample = sub.try_recv()
             except Exception as e:  # noqa: BLE001 - undeclared at shutdown, or a closed session

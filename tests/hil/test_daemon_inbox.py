@@ -1,0 +1,55 @@
+"""Realtime commands wait in Zenoh's FIFO until the loop takes them: a daemon in this process
+(kinematic fakes, realtime clock, real Zenoh on loopback), whose loop the test ticks by hand,
+and a client that sends a burst of three queues' worth of commands while the loop stands
+still. Nothing is applied before a tick, nothing is lost, at most one queue is taken per tick,
+and the commands apply in order."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pdlor.client import RobotClient
+from pdlor.daemon import Daemon, DaemonConfig
+
+pytestmark = pytest.mark.hil
+
+
+def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) -> None:
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    d = Daemon(DaemonConfig(robot_id="inbox", listen=(ep,), hardware="fake", camera=False))
+    d.open()
+    try:
+        loop = d.loop
+        assert loop is not None and loop.inbox is not None
+        cap = loop.cfg.command_queue_size
+        n = 3 * cap
+        actions = [np.full(6, (i + 1) / n) for i in range(n)]
+        with RobotClient.connect("inbox", [ep]) as c:
+            sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
+            sender.start()
+            time.sleep(1.0)
+            # the loop has not ticked: nothing was taken, however many arrived
+            assert loop.counters.commands_accepted == 0
+            per_tick: list[int] = []
+            t_end = time.monotonic() + 30.0
+            while loop.counters.commands_accepted < n and time.monotonic() < t_end:
+                before = loop.counters.commands_accepted
+                loop.tick()
+                per_tick.append(loop.counters.commands_accepted - before)
+                time.sleep(0.002)
+            sender.join(timeout=10.0)
+        k = loop.counters
+        assert k.commands_accepted == n, (k.commands_accepted, per_tick)
+        assert k.commands_rejected == 0 and k.queue_overflows == 0 and k.malformed == 0
+        assert max(per_tick) <= cap
+        assert per_tick[0] == cap  # the first tick takes a full queue from the burst
+        # in order: the last action sent is the one in force
+        ac = loop.pipe.cfg.admittance
+        k_last = np.asarray(ac.k_min) + actions[-1] * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
+        np.testing.assert_allclose(loop.pipe.admittance.stiffness, k_last)
+    finally:
+        d.close()
