@@ -336,8 +336,9 @@ def _origin(el: ET.Element | None) -> np.ndarray:
 
 def _lean_urdf(text: str, drop: tuple[str, ...] = FRAME_ONLY_LINKS) -> tuple[str, dict[str, tuple[str, np.ndarray]]]:
     """``text`` without the links ``drop`` (and their joints); returns the URDF and, per dropped
-    link, ``(parent link, T_parent_link)``. A dropped root must have one fixed child joint with
-    an identity origin (the URDF's ``world``): its child becomes the root."""
+    link, ``(parent link, T_parent_link)``. A dropped link must be massless and hang on a fixed
+    joint; a dropped root must have one fixed child joint with an identity origin (the URDF's
+    ``world``): its child becomes the root."""
     root = ET.fromstring(text)
     joints = root.findall("joint")
     links = {el.get("name"): el for el in root.findall("link")}
@@ -345,6 +346,9 @@ def _lean_urdf(text: str, drop: tuple[str, ...] = FRAME_ONLY_LINKS) -> tuple[str
     for name in drop:
         if name not in links:
             continue
+        mass = links[name].find("inertial/mass")
+        if mass is not None and float(mass.get("value", "0")) > 0.0:
+            raise ConfigError(f"URDF link {name!r} carries mass; it cannot be left out")
         j_in = next((j for j in joints if j.find("child").get("link") == name), None)  # type: ignore[union-attr]
         j_out = [j for j in joints if j.find("parent").get("link") == name]  # type: ignore[union-attr]
         if j_in is None:  # the root

@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import math
 import threading
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 
 from pdlor.drivers.base import Lifecycle, RobotMode, SafetyMode
-from pdlor.errors import LifecycleError, LimitViolation, NotConnectedError, SafetyStop
+from pdlor.errors import ConfigError, LifecycleError, LimitViolation, NotConnectedError, SafetyStop
 from pdlor.geometry import Pose, rotation_angle_rad
-from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld, SimWorldConfig
+from pdlor.sim_hardware.world import (
+    FRAME_ONLY_LINKS,
+    GRAVITY_M_S2,
+    SimWorld,
+    SimWorldConfig,
+    _lean_urdf,
+    _origin,
+    rpy_matrix,
+)
 
 
 @pytest.fixture(scope="module")
@@ -53,16 +62,55 @@ def test_steps_advance_the_clock_and_pybullet_frames_equal_kinematics(w):
         w.reset(q)
         w.step(1)
         q_now, _ = w.joint_state()
+        # tool0, ee_link and base are left out of the physics model: answered from their parents
         for link, frame in [("tool0", "tool0"), ("ft_sensor", "ft_sensor"), ("end_flange", "flange"),
-                            ("peg0", "peg0"), ("peg2", "peg2")]:
+                            ("peg0", "peg0"), ("peg2", "peg2"), ("ee_link", "ee_link"), ("base", "base"),
+                            ("base_link", "base_link")]:
             T_pb = w.link_pose_b(link)
             T_kin = kin.fk(q_now, frame)
             assert np.linalg.norm(T_pb[:3, 3] - T_kin[:3, 3]) < 1e-6, link
             assert rotation_angle_rad(T_pb[:3, :3], T_kin[:3, :3]) < 1e-6, link
+    assert not set(FRAME_ONLY_LINKS) & set(w.link_index)  # the multibody has none of them
     state = w.devices().arm.read()
     assert state.tcp_pose_b.frame == "base" and state.tcp_pose_b.child == "tool0"
     assert np.allclose(state.tcp_pose_b.matrix(), kin.fk(state.q_rad), atol=1e-9)
     assert state.stamp_s == w.clock.now_s()
+
+
+_CHAIN = """<robot name="r">
+  <link name="world"/>
+  <joint name="world_joint" type="fixed"><parent link="world"/><child link="a"/></joint>
+  <link name="a"><inertial><mass value="1"/><inertia ixx="1" iyy="1" izz="1" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="j1" type="{kind}"><parent link="a"/><child link="f1"/><origin xyz="0 0 1" rpy="0 0 1.5707963267948966"/>
+    <axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <link name="f1"/>
+  <joint name="j2" type="fixed"><parent link="f1"/><child link="f2"/><origin xyz="1 0 0"/></joint>
+  <link name="f2"/>
+  <joint name="j3" type="fixed"><parent link="f2"/><child link="b"/><origin xyz="0 0 0.5" rpy="0.3 0 0"/></joint>
+  <link name="b"><inertial><mass value="1"/><inertia ixx="1" iyy="1" izz="1" ixy="0" ixz="0" iyz="0"/></inertial></link>
+</robot>"""
+
+
+def test_lean_urdf_hangs_children_on_the_kept_parent_with_the_composed_origin():
+    text, frames = _lean_urdf(_CHAIN.format(kind="fixed"), ("world", "f2", "f1"))
+    root = ET.fromstring(text)
+    assert sorted(el.get("name") for el in root.findall("link")) == ["a", "b"]
+    (j,) = root.findall("joint")
+    assert j.find("parent").get("link") == "a" and j.find("child").get("link") == "b"
+    T_ab = rpy_matrix((0, 0, 1), (0, 0, math.pi / 2)) @ rpy_matrix((1, 0, 0), (0, 0, 0)) @ \
+        rpy_matrix((0, 0, 0.5), (0.3, 0, 0))
+    np.testing.assert_allclose(_origin(j.find("origin")), T_ab, atol=1e-12)
+    # dropped frames are known relative to the kept ancestor, f2 below f1 included
+    assert frames["f1"][0] == "a" and frames["f2"][0] == "a"
+    np.testing.assert_allclose(frames["f2"][1], rpy_matrix((0, 0, 1), (0, 0, math.pi / 2)) @
+                               rpy_matrix((1, 0, 0), (0, 0, 0)), atol=1e-12)
+    with pytest.raises(ConfigError, match="not fixed"):
+        _lean_urdf(_CHAIN.format(kind="revolute"), ("f1",))
+    with pytest.raises(ConfigError, match="mass"):
+        _lean_urdf(_CHAIN.format(kind="fixed"), ("a",))
+    with pytest.raises(ConfigError, match="root"):
+        _lean_urdf(_CHAIN.format(kind="fixed").replace('<child link="a"/>', '<child link="a"/><origin xyz="1 0 0"/>'),
+                   ("world",))
 
 
 def test_home_pose_holds_still_above_the_rack(w):
