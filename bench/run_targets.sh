@@ -27,6 +27,7 @@ run loop_spin      "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002
 run loop_position  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --mode position
 run roundtrip      "$PY" bench/bench_roundtrip.py
 run control_tick   "$PY" bench/bench_control_tick.py
+run tick_gap       "$PY" bench/bench_tick_gap.py
 run lockstep       "$PY" bench/bench_lockstep.py
 run ati_can        "$PY" bench/bench_ati_can.py --polls 5000 --paced-s 5
 run rtde           "$PY" bench/bench_rtde.py
