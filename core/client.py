@@ -23,6 +23,7 @@ them short.
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -397,12 +398,22 @@ class RobotClient:
             self._seq = (self._seq + 1) & 0xFFFFFFFF
             return self._seq
 
-    def command(self, msg: m.Message, wait: bool = False, timeout_s: float = 2.0) -> m.CommandAck | None:
+    def command(self, msg: m.Message, wait: bool = False, timeout_s: float = 2.0,
+                stamp_s: float | None = None) -> m.CommandAck | None:
         """Send one command message; with ``wait`` block for its acknowledgement and raise
-        when it was rejected (SafetyStop for a latched stop, LimitViolation otherwise)."""
+        when it was rejected (SafetyStop for a latched stop, LimitViolation otherwise).
+
+        ``stamp_s``: the command's stamp; default: now on this host's CLOCK_MONOTONIC
+        (``time.monotonic()``), from which the daemon's ``command_latency`` statistic measures
+        until its loop takes the command. A policy may instead pass the ``stamp_s`` of the
+        state its command answers: the daemon then measures from when it published that
+        state (``state_to_command_latency``: the observation -> action time)."""
         self._require_open()
         seq = self._next_seq()
-        msg = dataclasses.replace(msg, seq=seq, stamp_s=time.monotonic())
+        stamp = time.monotonic() if stamp_s is None else float(stamp_s)
+        if not math.isfinite(stamp):
+            raise LimitViolation(f"command stamp must be finite, got {stamp_s!r}")
+        msg = dataclasses.replace(msg, seq=seq, stamp_s=stamp)
         pub = self._pubs.get(msg.TYPE)
         if pub is None:
             raise LimitViolation(f"{msg.TYPE.name} is not a command")

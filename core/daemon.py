@@ -5,7 +5,8 @@ fixed-rate control loop (:mod:`pdlor.robot_loop`) and the key space ``pdlor/<rob
 Clock modes
 -----------
 * ``realtime``: the loop runs at ``rate_hz`` against the wall clock with absolute deadlines
-  (sleep to ``spin_s`` before the deadline, then spin); a tick that ends after the next
+  (sleep to ``spin_s`` before the deadline, then spin, taking commands from Zenoh's FIFO as
+  they arrive; the next tick applies them); a tick that ends after the next
   deadline counts as missed, and after more than a whole period late the schedule is
   re-anchored (no burst of catch-up ticks). In simulation every tick advances the world by one
   control period, so simulated time follows the wall clock as long as no deadline is missed.
@@ -24,6 +25,7 @@ the liveliness token, closes the session and exits 0.
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import gc
 import logging
@@ -34,6 +36,7 @@ import sys
 import threading
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -47,6 +50,8 @@ from pdlor.control.pipeline import PipelineConfig
 from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, ProtocolError
 from pdlor.robot_loop import ControlLoop, Hardware, LoopConfig, build_hardware
 from pdlor.transport import DEFAULT_ENDPOINT, open_session
+
+_yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: None)
 
 log = logging.getLogger("pdlor.daemon")
 
@@ -80,7 +85,10 @@ class DaemonConfig:
     """Lockstep: publish arm state and wrench after the last tick of each step (``step``) or
     after every tick (``tick``, slower). Realtime always publishes every tick."""
     spin_s: float = 0.0002
-    """Realtime: busy-wait this long before each deadline instead of sleeping (s)."""
+    """Realtime: busy-wait this long before each deadline instead of sleeping (s). Commands
+    that arrive while the loop spins are decoded (and their latency stamped) at once; those
+    that arrive while it sleeps wait in Zenoh's FIFO until it wakes. With spin_s >= the period
+    the loop never sleeps (one CPU stays busy) and every command is taken when it arrives."""
     rt_priority: int = 0
     """Realtime: run the control loop thread under SCHED_FIFO at this priority (1-99; Linux,
     needs CAP_SYS_NICE or root). 0 = normal scheduling. On a loaded machine this is what keeps
@@ -157,6 +165,11 @@ def load_config(path: str | Path | None) -> DaemonFile:
 # ============================================================================ zenoh side
 
 
+PUBLISHED_STATES_KEPT = 256
+"""Arm states whose publication time the sink remembers (0.5 s at 500 Hz): a command stamped
+with the stamp of one of them is measured from that publication."""
+
+
 class ZenohSink:
     """The loop's :class:`~pdlor.robot_loop.Sink` on Zenoh publishers."""
 
@@ -186,9 +199,25 @@ class ZenohSink:
         self._all = [self._arm, self._wrench, self._status, self._event, self._ack, self._color,
                      self._depth, self._intr]
         self._img_seq = 0
+        # When each recent arm state went out (its stamp -> time.monotonic() after the put),
+        # for the state -> command latency of commands stamped with the state they answer.
+        self._published: dict[float, float] = {}
+        self._published_order: collections.deque[float] = collections.deque()
 
     def arm_state(self, msg: m.ArmStateMsg) -> None:
         self._arm.put(msg.encode())
+        stamp = msg.stamp_s
+        if stamp not in self._published:
+            order = self._published_order
+            if len(order) >= PUBLISHED_STATES_KEPT:
+                self._published.pop(order.popleft(), None)
+            order.append(stamp)
+        self._published[stamp] = time.monotonic()
+
+    def published_at(self, stamp_s: float) -> float | None:
+        """``time.monotonic()`` when the arm state stamped ``stamp_s`` was published (one of
+        the last :data:`PUBLISHED_STATES_KEPT`), else None."""
+        return self._published.get(stamp_s)
 
     def wrench(self, msg: m.WrenchMsg) -> None:
         self._wrench.put(msg.encode())
@@ -275,6 +304,7 @@ class Daemon:
         self.loop: ControlLoop | None = None
         self.stats = LoopStats(cfg.stats_window)
         self.cmd_latency = LoopStats(4096)
+        self.state_cmd_latency = LoopStats(4096)
         """Command latency, client stamp -> the daemon takes the command (realtime: at the start of
         the next tick; lockstep: Zenoh's callback), same-host clients only."""
         self._pipeline_cfg = pipeline_cfg
@@ -359,23 +389,45 @@ class Daemon:
         self._stop.set()
 
     # ------------------------------------------------------------------ zenoh callbacks
-    def _poll_commands(self) -> None:
-        """The loop's inbox (realtime): the commands that arrived since the last tick, at most
-        ``command_queue_size`` (the loop's queue, drained every tick, never overflows; the rest
-        waits in the FIFO for the next tick)."""
+    def _poll_commands(self, limit: int | None = None) -> int:
+        """Take commands from Zenoh's FIFO (realtime), decode them and queue them for the loop:
+        at most ``limit`` (default: what the loop's queue has room for, so one tick never
+        applies more than ``command_queue_size``; the rest waits in the FIFO). Called as the
+        loop's inbox at the start of a tick and while the loop waits for its deadline, so a
+        command is decoded (and its latency stamped) when it arrives, not in the next tick.
+        Returns how many it took."""
         sub = self._cmd_sub
         loop = self.loop
-        if loop is None:
-            return
-        for _ in range(loop.cfg.command_queue_size):
+        if loop is None or sub is None:
+            return 0
+        room = loop.queue_room()
+        n = room if limit is None else min(limit, room)
+        taken = 0
+        while taken < n:
             try:
                 sample = sub.try_recv()
             except Exception as e:  # noqa: BLE001 - undeclared at shutdown, or a closed session
                 log.debug("command subscriber: %s", e)
-                return
+                break
             if sample is None:
-                return
+                break
+            taken += 1
             self._on_command(sample)
+        return taken
+
+    def _wait_until(self, deadline: float, clock: Callable[[], float] = time.perf_counter) -> None:
+        """Realtime: idle until ``deadline`` (``clock`` seconds): sleep until ``spin_s`` before
+        it, then spin. While spinning, commands are taken from Zenoh's FIFO as they arrive
+        (:meth:`_poll_commands`); between polls sched_yield gives the CPU to any other runnable
+        thread of this core. The spin keeps the CPU awake: a halted vCPU wakes late and runs
+        the next tick on cold caches."""
+        remaining = deadline - clock() - self.cfg.spin_s
+        if remaining > 0:
+            time.sleep(remaining)
+        poll = self._poll_commands if self._cmd_sub is not None else (lambda limit=None: 0)
+        while clock() < deadline:
+            if not poll(1):
+                _yield_cpu()
 
     def _on_command(self, sample: Any) -> None:
         loop = self.loop
@@ -398,9 +450,15 @@ class Daemon:
         except Exception as e:  # noqa: BLE001 - whatever the bytes are, the daemon stays up
             loop.count_malformed(suffix, f"undecodable: {type(e).__name__}: {e}")
             return
-        lat = time.monotonic() - msg.stamp_s  # same-host clients stamp with CLOCK_MONOTONIC
-        if 0.0 <= lat < 1.0:
-            self.cmd_latency.add(lat, 0.0)
+        now = time.monotonic()
+        sink = self._sink
+        published = sink.published_at(msg.stamp_s) if sink is not None else None
+        if published is not None:  # stamped with the state it answers
+            self.state_cmd_latency.add(now - published, 0.0)
+        else:
+            lat = now - msg.stamp_s  # same-host clients stamp with CLOCK_MONOTONIC
+            if 0.0 <= lat < 1.0:
+                self.cmd_latency.add(lat, 0.0)
         if not loop.submit(suffix, msg):
             log.warning("command queue full; dropped %s", expect.name)
 
@@ -465,10 +523,11 @@ class Daemon:
                              "workspace_max_b_m": list(sc.workspace_max_b_m)}
             out["sim_time_s"] = hw.clock.now_s() if hw is not None else None
         out["loop"] = self.stats.summary()
-        lat = self.cmd_latency.summary()
-        out["command_latency"] = {"samples": lat["samples"]} if lat["samples"] == 0 else {
-            "samples": lat["samples"], "p50_us": lat["period_p50_us"], "p99_us": lat["period_p99_us"],
-            "max_us": lat["period_max_us"], "note": "client stamp (CLOCK_MONOTONIC) to daemon callback; same host"}
+        taken = ("taken from Zenoh's FIFO by the loop: as it arrives while the loop spins "
+                 "(spin_s), else when the loop wakes or starts its next tick")
+        out["command_latency"] = _latency(self.cmd_latency, f"client stamp (CLOCK_MONOTONIC, same host) -> {taken}")
+        out["state_to_command_latency"] = _latency(
+            self.state_cmd_latency, f"publication of the arm state whose stamp the command carries -> {taken}")
         return out
 
     def _on_info(self, query: Any) -> None:
@@ -555,9 +614,7 @@ class Daemon:
                                                        daemon=True)
                 self._camera_thread.start()
         period = 1.0 / self.cfg.rate_hz
-        spin = self.cfg.spin_s
         clock = time.perf_counter
-        yield_cpu = getattr(os, "sched_yield", None) or (lambda: None)
         # Everything allocated so far (models, worlds, sessions) lives for the whole run: move it
         # out of the collector's reach, so a full collection never scans it inside a tick.
         gc.collect()
@@ -583,14 +640,7 @@ class Daemon:
                 if end > deadline + period:
                     deadline = end  # re-anchor: no burst of catch-up ticks
                     continue
-            remaining = deadline - clock() - spin
-            if remaining > 0:
-                time.sleep(remaining)
-            # Spin to the deadline: the CPU stays awake (a halted vCPU wakes late and runs the
-            # next tick on cold caches), and sched_yield releases the GIL, so Zenoh's callback
-            # threads deliver commands meanwhile instead of waiting for the switch interval.
-            while clock() < deadline:
-                yield_cpu()
+            self._wait_until(deadline, clock)
         if self._camera_thread is not None:
             self._camera_thread.join(timeout=2.0)
         self._stop_camera_node()
@@ -708,6 +758,15 @@ class Daemon:
             if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:
                 self._render_and_publish(cam)
         return loop.step_reply().encode()
+
+
+def _latency(stats: LoopStats, note: str) -> dict[str, Any]:
+    """A latency statistic for the info reply (LoopStats' periods as latencies)."""
+    s = stats.summary()
+    if s["samples"] == 0:
+        return {"samples": 0, "note": note}
+    return {"samples": s["samples"], "p50_us": s["period_p50_us"], "p99_us": s["period_p99_us"],
+            "max_us": s["period_max_us"], "note": note}
 
 
 def _dist_version(name: str) -> str:

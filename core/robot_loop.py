@@ -366,6 +366,11 @@ class ControlLoop:
             self._queue.append((key, msg))
             return True
 
+    def queue_room(self) -> int:
+        """How many more commands the queue takes before the next tick drains it."""
+        with self._qlock:
+            return self.cfg.command_queue_size - len(self._queue)
+
     def count_malformed(self, key: str, reason: str) -> None:
         c = self.counters
         c.malformed += 1

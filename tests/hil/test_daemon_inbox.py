@@ -12,8 +12,10 @@ import time
 import numpy as np
 import pytest
 
+from pdlor import messages as m
 from pdlor.client import RobotClient
 from pdlor.daemon import Daemon, DaemonConfig
+from pdlor.errors import LimitViolation
 
 pytestmark = pytest.mark.hil
 
@@ -51,5 +53,70 @@ def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) 
         ac = loop.pipe.cfg.admittance
         k_last = np.asarray(ac.k_min) + actions[-1] * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
         np.testing.assert_allclose(loop.pipe.admittance.stiffness, k_last)
+    finally:
+        d.close()
+
+
+def test_commands_are_taken_while_the_loop_waits_and_applied_at_the_next_tick(tcp_port) -> None:
+    """While the loop spins to its deadline it takes (decodes) commands as they arrive, at
+    most what the loop's queue has room for, and applies none of them before the tick."""
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    d = Daemon(DaemonConfig(robot_id="intake", listen=(ep,), hardware="fake", camera=False, spin_s=0.01))
+    d.open()
+    try:
+        loop = d.loop
+        assert loop is not None
+        cap = loop.cfg.command_queue_size
+        n = 3 * cap
+        actions = [np.full(6, (i + 1) / n) for i in range(n)]
+        with RobotClient.connect("intake", [ep]) as c:
+            sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
+            sender.start()
+            time.sleep(1.0)
+            per_tick: list[int] = []
+            t_end = time.monotonic() + 30.0
+            while loop.counters.commands_accepted < n and time.monotonic() < t_end:
+                before = loop.counters.commands_accepted
+                d._wait_until(time.perf_counter() + 0.01)  # spins the whole 10 ms
+                assert loop.counters.commands_accepted == before  # taken, not applied
+                waiting = cap - loop.queue_room()
+                loop.tick()
+                per_tick.append(loop.counters.commands_accepted - before)
+                assert per_tick[-1] == waiting  # the tick applied what the wait took
+            sender.join(timeout=10.0)
+        k = loop.counters
+        assert k.commands_accepted == n, (k.commands_accepted, per_tick)
+        assert k.queue_overflows == 0 and k.commands_rejected == 0
+        assert per_tick[0] == cap and max(per_tick) <= cap
+        ac = loop.pipe.cfg.admittance
+        k_last = np.asarray(ac.k_min) + actions[-1] * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
+        np.testing.assert_allclose(loop.pipe.admittance.stiffness, k_last)
+    finally:
+        d.close()
+
+
+def test_a_command_stamped_with_a_state_is_measured_from_that_state(tcp_port) -> None:
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    d = Daemon(DaemonConfig(robot_id="obs2act", listen=(ep,), hardware="fake", camera=False, spin_s=0.01))
+    d.open()
+    try:
+        loop = d.loop
+        assert loop is not None
+        with RobotClient.connect("obs2act", [ep]) as c:
+            loop.tick()  # publishes an arm state
+            st = c.wait_state()
+            c.command(m.Stiffness(np.full(6, 0.5)), stamp_s=st.stamp_s)  # answers that state
+            c.set_stiffness(np.full(6, 0.25))  # stamped now, on the client's CLOCK_MONOTONIC
+            t_end = time.monotonic() + 10.0
+            while loop.queue_room() > loop.cfg.command_queue_size - 2 and time.monotonic() < t_end:
+                d._wait_until(time.perf_counter() + 0.01)
+            loop.tick()
+            with pytest.raises(LimitViolation, match="finite"):
+                c.command(m.Stiffness(np.full(6, 0.5)), stamp_s=float("nan"))
+        info = d.info()
+        assert info["state_to_command_latency"]["samples"] == 1
+        assert info["command_latency"]["samples"] == 1
+        assert 0.0 < info["state_to_command_latency"]["p50_us"] < 10e6
+        assert loop.counters.commands_accepted == 2
     finally:
         d.close()
