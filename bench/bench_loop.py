@@ -8,12 +8,14 @@ statistics (info reply).
 
     .venv/bin/python bench/bench_loop.py               # 15 s
     .venv/bin/python bench/bench_loop.py --duration-s 60
+    .venv/bin/python bench/bench_loop.py --spin-s 0.002 --info-hz 10   # + a dashboard polling info
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import threading
 import time
 
 import numpy as np
@@ -31,6 +33,8 @@ def main() -> None:
     p.add_argument("--rt-priority", type=int, default=0,
                    help="daemon --rt-priority (SCHED_FIFO for its loop thread; needs root)")
     p.add_argument("--spin-s", type=float, default=0.0002, help="daemon [daemon] spin_s: busy-wait before each deadline")
+    p.add_argument("--info-hz", type=float, default=0.0,
+                   help="a second client queries info at this rate (a monitoring tool); 0: no second client")
     a = p.parse_args()
     n = int(a.duration_s * a.rate_hz * 1.2) + 1000
     cfg = f"[daemon]\nstats_window = {n}\nspin_s = {a.spin_s}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
@@ -43,7 +47,21 @@ def main() -> None:
         if a.mode == "admittance":
             c.select_controller("admittance")
         time.sleep(0.5)
+        stop = threading.Event()
+        infos = [0]
+
+        def monitor() -> None:  # a second client, polling info as a dashboard would
+            with RobotClient.connect(d.robot_id, [d.endpoint]) as c2:
+                while not stop.wait(1.0 / a.info_hz):
+                    c2.info()
+                    infos[0] += 1
+
+        mon = threading.Thread(target=monitor, daemon=True)
+        if a.info_hz > 0:
+            mon.start()
+            time.sleep(1.0)
         base = c.info()
+        n_info0 = infos[0]
         t0 = time.monotonic()
         k = 0
         while time.monotonic() - t0 < a.duration_s:
@@ -57,12 +75,17 @@ def main() -> None:
             k += 1
             time.sleep(0.02)
         info = c.info()
+        n_info = infos[0] - n_info0
+        stop.set()
+        if mon.is_alive():
+            mon.join(timeout=10.0)
     L = info["loop"]
     ticks = info["counters"]["ticks"] - base["counters"]["ticks"]
     missed = info["counters"]["missed_deadlines"] - base["counters"]["missed_deadlines"]
     minutes = a.duration_s / 60.0
     print(f"pdlor daemon control loop, {a.rate_hz:g} Hz, sim hardware, {a.mode} controller "
-          f"(client commands at 50 Hz), camera {'on (node process)' if a.camera else 'off'}, {a.duration_s:g} s")
+          f"(client commands at 50 Hz), camera {'on (node process)' if a.camera else 'off'}, {a.duration_s:g} s"
+          + (f", a second client answered {n_info} info queries" if a.info_hz > 0 else ""))
     print(f"  ticks {ticks} ({ticks / a.duration_s:.1f}/s), samples in stats {L['samples']}")
     print(f"  period p50 {L['period_p50_us']:.0f} us  p99 {L['period_p99_us']:.0f} us  max {L['period_max_us']:.0f} us")
     print(f"  work   p50 {L['work_p50_us']:.0f} us  p99 {L['work_p99_us']:.0f} us  (budget {1e6 / a.rate_hz:.0f} us)")

@@ -27,8 +27,10 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import functools
 import gc
 import logging
+import math
 import os
 import queue
 import signal
@@ -165,6 +167,11 @@ def load_config(path: str | Path | None) -> DaemonFile:
 # ============================================================================ zenoh side
 
 
+INFO_MAX_WAIT_S = 0.25
+"""Realtime: an info query waits at most this long for idle time in the loop (s)."""
+INFO_MARGIN_S = 0.0002
+"""Realtime: an info reply is built only when the loop has its recent cost + this left (s)."""
+
 PUBLISHED_STATES_KEPT = 256
 """Arm states whose publication time the sink remembers (0.5 s at 500 Hz): a command stamped
 with the stamp of one of them is measured from that publication."""
@@ -275,11 +282,20 @@ class LoopStats:
         k = min(self.n, len(self.periods))
         if k == 0:
             return {"samples": 0}
-        p = self.periods[:k] * 1e6
-        w = self.work[:k] * 1e6
-        return {"samples": int(k), "period_p50_us": float(np.percentile(p, 50)),
-                "period_p99_us": float(np.percentile(p, 99)), "period_max_us": float(p.max()),
-                "work_p50_us": float(np.percentile(w, 50)), "work_p99_us": float(np.percentile(w, 99))}
+        p = np.sort(self.periods[:k])  # SIMD-sorted: cheaper than np.percentile's partition
+        w = np.sort(self.work[:k])
+        return {"samples": int(k), "period_p50_us": _quantile(p, 0.5) * 1e6,
+                "period_p99_us": _quantile(p, 0.99) * 1e6, "period_max_us": float(p[-1]) * 1e6,
+                "work_p50_us": _quantile(w, 0.5) * 1e6, "work_p99_us": _quantile(w, 0.99) * 1e6}
+
+
+def _quantile(a_sorted: np.ndarray, q: float) -> float:
+    """The ``q`` quantile of a sorted, non-empty array, interpolated linearly (numpy's
+    default method)."""
+    x = q * (len(a_sorted) - 1)
+    lo = int(x)
+    hi = min(lo + 1, len(a_sorted) - 1)
+    return float(a_sorted[lo] + (a_sorted[hi] - a_sorted[lo]) * (x - lo))
 
 
 class Daemon:
@@ -296,6 +312,9 @@ class Daemon:
         self.lockstep = cfg.clock == "lockstep"
         self._stop = threading.Event()
         self._steps: queue.Queue = queue.Queue()
+        self._info_sub: Any = None
+        self._info_pending: collections.deque[tuple[float, Any]] = collections.deque()
+        self._info_cost_s = 0.001
         self._hw: Hardware | None = None
         self._session: Any = None
         self._decls: list[Any] = []
@@ -349,11 +368,24 @@ class Daemon:
                     k.commands_wildcard, zenoh.handlers.FifoChannel(self.loop.cfg.command_queue_size))
                 self._decls.append(self._cmd_sub)
                 self.loop.inbox = self._poll_commands
-            self._decls.append(s.declare_queryable(k.info, self._on_info))
+            if self.lockstep:
+                self._decls.append(s.declare_queryable(k.info, self._on_info))
+            else:
+                # Realtime: info queries wait in Zenoh's FIFO and the loop answers them in its
+                # idle time (building the reply takes the GIL for ~1 ms: on Zenoh's thread it
+                # would stall the tick it lands in; polled at 10 Hz that was 180-780 missed
+                # deadlines per minute).
+                import zenoh
+
+                self._info_sub = s.declare_queryable(k.info, zenoh.handlers.FifoChannel(16))
+                self._decls.append(self._info_sub)
             self._decls.append(s.declare_queryable(k.step, self._on_step))
             self._decls.append(s.declare_queryable(k.reset, self._on_reset))
             self._decls.append(s.declare_subscriber(k.internal_camera, self._on_camera_node))
             self._decls.append(s.liveliness().declare_token(k.alive))
+            # Build one info reply now: the first one pays for one-time lookups (package
+            # metadata, ~15 ms) that must not land in a realtime tick's idle time.
+            m.InfoReply(_json_safe(self.info())).encode()
         except BaseException:
             self.close()
             raise
@@ -416,11 +448,12 @@ class Daemon:
         return taken
 
     def _wait_until(self, deadline: float, clock: Callable[[], float] = time.perf_counter) -> None:
-        """Realtime: idle until ``deadline`` (``clock`` seconds): sleep until ``spin_s`` before
-        it, then spin. While spinning, commands are taken from Zenoh's FIFO as they arrive
+        """Realtime: idle until ``deadline`` (``clock`` seconds): answer the pending info
+        queries that fit, sleep until ``spin_s`` before the deadline, then spin. While spinning, commands are taken from Zenoh's FIFO as they arrive
         (:meth:`_poll_commands`); between polls sched_yield gives the CPU to any other runnable
         thread of this core. The spin keeps the CPU awake: a halted vCPU wakes late and runs
         the next tick on cold caches."""
+        self._serve_info_queries(deadline, clock)
         remaining = deadline - clock() - self.cfg.spin_s
         if remaining > 0:
             time.sleep(remaining)
@@ -535,7 +568,37 @@ class Daemon:
             body = m.InfoReply(_json_safe(self.info())).encode()
         except Exception as e:  # noqa: BLE001
             body = m.ErrorReply(m.ErrorCode.INTERNAL, f"info: {e}").encode()
-        query.reply(self.keys.info, body)
+        try:
+            query.reply(self.keys.info, body)
+        except Exception as e:  # noqa: BLE001 - the querier gave up, or the session is closing
+            log.debug("info reply: %s", e)
+
+    def _serve_info_queries(self, deadline: float, clock: Callable[[], float]) -> None:
+        """Realtime, at the start of the loop's idle time: answer the pending info queries
+        that fit before ``deadline`` (the recent cost of one reply + ``INFO_MARGIN_S``), and any query that
+        has waited ``INFO_MAX_WAIT_S`` whatever the time left (an overloaded loop still
+        answers, at the price of a late tick)."""
+        sub = self._info_sub
+        if sub is None:
+            return
+        pending = self._info_pending
+        while True:
+            try:
+                q = sub.try_recv()
+            except Exception as e:  # noqa: BLE001 - undeclared at shutdown
+                log.debug("info queryable: %s", e)
+                break
+            if q is None:
+                break
+            pending.append((clock(), q))
+        while pending:
+            now = clock()
+            seen, q = pending[0]
+            if deadline - now < self._info_cost_s + INFO_MARGIN_S and now - seen < INFO_MAX_WAIT_S:
+                return
+            pending.popleft()
+            self._on_info(q)
+            self._info_cost_s = 0.8 * self._info_cost_s + 0.2 * (clock() - now)
 
     def _on_step(self, query: Any) -> None:
         if not self.lockstep:
@@ -769,7 +832,9 @@ def _latency(stats: LoopStats, note: str) -> dict[str, Any]:
             "max_us": s["period_max_us"], "note": note}
 
 
+@functools.cache
 def _dist_version(name: str) -> str:
+    """An installed distribution's version (cached: the lookup parses its metadata, ~0.8 ms)."""
     try:
         from importlib.metadata import version
 
@@ -779,17 +844,28 @@ def _dist_version(name: str) -> str:
 
 
 def _json_safe(o: Any) -> Any:
+    """``o`` with only JSON types: numpy scalars to Python numbers, NaN/inf to None, tuples to
+    lists, anything else to its str (the plain types first: this runs on every info reply)."""
+    t = type(o)
+    if t is str or t is int or t is bool or o is None:
+        return o
+    if t is float:
+        return o if math.isfinite(o) else None
+    if t is dict:
+        return {str(k): _json_safe(v) for k, v in o.items()}
+    if t is list or t is tuple:
+        return [_json_safe(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        f = float(o)
+        return f if math.isfinite(f) else None
+    if isinstance(o, (np.integer, int)):
+        return int(o)
     if isinstance(o, dict):
         return {str(k): _json_safe(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
         return [_json_safe(v) for v in o]
-    if isinstance(o, (np.floating, float)):
-        f = float(o)
-        return f if np.isfinite(f) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, (str, int, bool)) or o is None:
-        return o
+    if isinstance(o, str):
+        return str(o)
     return str(o)
 
 

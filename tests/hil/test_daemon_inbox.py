@@ -20,6 +20,20 @@ from pdlor.errors import LimitViolation
 pytestmark = pytest.mark.hil
 
 
+def _connect(d: Daemon, robot_id: str, ep: str) -> RobotClient:
+    """RobotClient.connect against a daemon whose loop this test runs by hand: connect
+    queries info, which a realtime daemon answers in its loop's idle time, so pump that."""
+    box: list = []
+    t = threading.Thread(target=lambda: box.append(RobotClient.connect(robot_id, [ep], timeout_s=10.0)),
+                         daemon=True)
+    t.start()
+    while t.is_alive():
+        d._serve_info_queries(time.perf_counter() + 0.01, time.perf_counter)
+        time.sleep(0.001)
+    assert box, "connect failed"
+    return box[0]
+
+
 def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) -> None:
     ep = f"tcp/127.0.0.1:{tcp_port}"
     d = Daemon(DaemonConfig(robot_id="inbox", listen=(ep,), hardware="fake", camera=False))
@@ -30,7 +44,7 @@ def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) 
         cap = loop.cfg.command_queue_size
         n = 3 * cap
         actions = [np.full(6, (i + 1) / n) for i in range(n)]
-        with RobotClient.connect("inbox", [ep]) as c:
+        with _connect(d, "inbox", ep) as c:
             sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
             sender.start()
             time.sleep(1.0)
@@ -69,7 +83,7 @@ def test_commands_are_taken_while_the_loop_waits_and_applied_at_the_next_tick(tc
         cap = loop.cfg.command_queue_size
         n = 3 * cap
         actions = [np.full(6, (i + 1) / n) for i in range(n)]
-        with RobotClient.connect("intake", [ep]) as c:
+        with _connect(d, "intake", ep) as c:
             sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
             sender.start()
             time.sleep(1.0)
@@ -102,7 +116,7 @@ def test_a_command_stamped_with_a_state_is_measured_from_that_state(tcp_port) ->
     try:
         loop = d.loop
         assert loop is not None
-        with RobotClient.connect("obs2act", [ep]) as c:
+        with _connect(d, "obs2act", ep) as c:
             loop.tick()  # publishes an arm state
             st = c.wait_state()
             c.command(m.Stiffness(np.full(6, 0.5)), stamp_s=st.stamp_s)  # answers that state
@@ -118,5 +132,49 @@ def test_a_command_stamped_with_a_state_is_measured_from_that_state(tcp_port) ->
         assert info["command_latency"]["samples"] == 1
         assert 0.0 < info["state_to_command_latency"]["p50_us"] < 10e6
         assert loop.counters.commands_accepted == 2
+    finally:
+        d.close()
+
+
+def test_info_queries_are_answered_in_the_loops_idle_time(tcp_port) -> None:
+    """Realtime: an info query waits in Zenoh's FIFO until the loop has the time to build the
+    reply before its next deadline; with no time left it waits INFO_MAX_WAIT_S, then is
+    answered anyway (an overloaded loop still answers)."""
+    from pdlor.daemon import INFO_MAX_WAIT_S
+
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    d = Daemon(DaemonConfig(robot_id="idleinfo", listen=(ep,), hardware="fake", camera=False))
+    d.open()
+    try:
+        clock = time.perf_counter
+        got: list[dict] = []
+        connected = threading.Event()
+        done = threading.Event()
+
+        def ask() -> None:
+            with RobotClient.connect("idleinfo", [ep], timeout_s=10.0) as c:  # queries info
+                connected.set()
+                got.append(c.info())
+            done.set()
+
+        threading.Thread(target=ask, daemon=True).start()
+        t_end = clock() + 10.0
+        while not d._info_pending and clock() < t_end:  # connect's query arrives
+            d._serve_info_queries(clock(), clock)  # no time left before this "deadline"
+            time.sleep(0.001)
+        seen = clock()
+        assert d._info_pending
+        while clock() - seen < 0.5 * INFO_MAX_WAIT_S:
+            d._serve_info_queries(clock(), clock)
+            time.sleep(0.001)
+        assert not connected.is_set()  # no idle time: not answered yet
+        while not connected.is_set() and clock() < t_end:
+            d._serve_info_queries(clock(), clock)
+            time.sleep(0.001)
+        assert connected.is_set() and clock() - seen >= 0.9 * INFO_MAX_WAIT_S  # answered anyway
+        while not done.is_set() and clock() < t_end:  # the next query: answered in idle time
+            d._wait_until(clock() + 0.01)
+        assert done.is_set() and got[0]["robot_id"] == "idleinfo" and got[0]["clock"] == "realtime"
+        assert "state_to_command_latency" in got[0] and "command_latency" in got[0]
     finally:
         d.close()

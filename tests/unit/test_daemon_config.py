@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pdlor.daemon import DaemonConfig, build_parser, config_from_args, load_config
@@ -41,3 +42,36 @@ def test_command_line_overrides_the_file() -> None:
     assert f.daemon.clock == "lockstep" and f.daemon.robot_id == "left"
     assert f.daemon.listen == ("tcp/127.0.0.1:7500",) and f.daemon.camera is False
     assert DaemonConfig().listen == ("tcp/127.0.0.1:7447",)
+
+
+def test_loop_stats_quantiles_match_numpy_over_the_ring() -> None:
+    from pdlor.daemon import LoopStats
+
+    st = LoopStats(1000)
+    assert st.summary() == {"samples": 0}
+    rng = np.random.default_rng(3)
+    x = rng.gamma(2.0, 1e-3, 1700)  # more than the ring holds: the oldest 700 drop out
+    for v in x:
+        st.add(float(v), float(v) / 4)
+    s = st.summary()
+    kept = x[-1000:]
+    assert s["samples"] == 1000
+    for q in (50, 99):
+        assert s[f"period_p{q}_us"] == pytest.approx(np.percentile(kept, q) * 1e6, rel=1e-12)
+        assert s[f"work_p{q}_us"] == pytest.approx(np.percentile(kept / 4, q) * 1e6, rel=1e-12)
+    assert s["period_max_us"] == pytest.approx(kept.max() * 1e6, rel=1e-12)
+
+
+def test_json_safe_keeps_json_types_and_replaces_the_rest() -> None:
+    import json
+
+    from pdlor.daemon import _json_safe
+
+    src = {"a": 1, "b": True, "c": None, "d": "s", "e": 1.5, "f": float("nan"), "g": float("inf"),
+           "h": np.float32(2.5), "i": np.int64(7), "j": (1, 2.0), "k": [np.float64("nan")], 3: {"x": b"z"},
+           "l": np.bool_(True)}
+    out = _json_safe(src)
+    assert out == {"a": 1, "b": True, "c": None, "d": "s", "e": 1.5, "f": None, "g": None, "h": 2.5, "i": 7,
+                   "j": [1, 2.0], "k": [None], "3": {"x": "b'z'"}, "l": "True"}
+    assert type(out["h"]) is float and type(out["i"]) is int
+    json.dumps(out, allow_nan=False)  # strict JSON
