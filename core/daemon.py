@@ -313,6 +313,7 @@ class Daemon:
         self._stop = threading.Event()
         self._steps: queue.Queue = queue.Queue()
         self._info_sub: Any = None
+        self._camera_sub: Any = None
         self._info_pending: collections.deque[tuple[float, Any]] = collections.deque()
         self._info_cost_s = 0.001
         self._hw: Hardware | None = None
@@ -381,7 +382,15 @@ class Daemon:
                 self._decls.append(self._info_sub)
             self._decls.append(s.declare_queryable(k.step, self._on_step))
             self._decls.append(s.declare_queryable(k.reset, self._on_reset))
-            self._decls.append(s.declare_subscriber(k.internal_camera, self._on_camera_node))
+            if self.lockstep:
+                self._decls.append(s.declare_subscriber(k.internal_camera, self._on_camera_node))
+            else:
+                # The camera node's frames (realtime simulation) wait in a FIFO too and the loop
+                # forwards them in its idle time: no Python on Zenoh's threads during a tick.
+                import zenoh
+
+                self._camera_sub = s.declare_subscriber(k.internal_camera, zenoh.handlers.FifoChannel(16))
+                self._decls.append(self._camera_sub)
             self._decls.append(s.liveliness().declare_token(k.alive))
             # Build one info reply now: the first one pays for one-time lookups (package
             # metadata, ~15 ms) that must not land in a realtime tick's idle time.
@@ -448,11 +457,12 @@ class Daemon:
         return taken
 
     def _wait_until(self, deadline: float, clock: Callable[[], float] = time.perf_counter) -> None:
-        """Realtime: idle until ``deadline`` (``clock`` seconds): answer the pending info
-        queries that fit, sleep until ``spin_s`` before the deadline, then spin. While spinning, commands are taken from Zenoh's FIFO as they arrive
+        """Realtime: idle until ``deadline`` (``clock`` seconds): forward the camera node's
+        frames, answer the pending info queries that fit, sleep until ``spin_s`` before the deadline, then spin. While spinning, commands are taken from Zenoh's FIFO as they arrive
         (:meth:`_poll_commands`); between polls sched_yield gives the CPU to any other runnable
         thread of this core. The spin keeps the CPU awake: a halted vCPU wakes late and runs
         the next tick on cold caches."""
+        self._forward_camera_frames()
         self._serve_info_queries(deadline, clock)
         remaining = deadline - clock() - self.cfg.spin_s
         if remaining > 0:
@@ -572,6 +582,22 @@ class Daemon:
             query.reply(self.keys.info, body)
         except Exception as e:  # noqa: BLE001 - the querier gave up, or the session is closing
             log.debug("info reply: %s", e)
+
+    def _forward_camera_frames(self) -> None:
+        """Realtime, in the loop's idle time: forward what the camera node sent (a frame is
+        three puts of shared-memory payloads, no copy)."""
+        sub = self._camera_sub
+        if sub is None:
+            return
+        for _ in range(16):
+            try:
+                sample = sub.try_recv()
+            except Exception as e:  # noqa: BLE001 - undeclared at shutdown
+                log.debug("camera subscriber: %s", e)
+                return
+            if sample is None:
+                return
+            self._on_camera_node(sample)
 
     def _serve_info_queries(self, deadline: float, clock: Callable[[], float]) -> None:
         """Realtime, at the start of the loop's idle time: answer the pending info queries
