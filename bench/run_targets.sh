@@ -3,7 +3,7 @@
 # keep the logs: the note quotes the medians of these runs. Floors first (what the host allows
 # a bare Python loop and a bare Zenoh ping-pong), then pdlor's figures.
 #
-#   bash bench/run_targets.sh [RUNS] [OUT_DIR]       # ~15 min with RUNS=3 on 2 cores
+#   bash bench/run_targets.sh [RUNS] [OUT_DIR]       # ~20 min with RUNS=3 on 2 cores
 #   ONLY="loop_spin roundtrip" bash bench/run_targets.sh 3   # a subset, by the names below
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,6 +25,8 @@ run floor_pingpong "$PY" bench/bench_zenoh_pingpong.py
 run loop_sleep     "$PY" bench/bench_loop.py --duration-s 20
 run loop_spin      "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002
 run loop_position  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --mode position
+run loop_info      "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --info-hz 10
+run loop_camera    "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --camera
 run roundtrip      "$PY" bench/bench_roundtrip.py
 run control_tick   "$PY" bench/bench_control_tick.py
 run tick_gap       "$PY" bench/bench_tick_gap.py
