@@ -90,6 +90,12 @@ def main() -> None:
     print(f"  period p50 {L['period_p50_us']:.0f} us  p99 {L['period_p99_us']:.0f} us  max {L['period_max_us']:.0f} us")
     print(f"  work   p50 {L['work_p50_us']:.0f} us  p99 {L['work_p99_us']:.0f} us  (budget {1e6 / a.rate_hz:.0f} us)")
     print(f"  missed deadlines {missed} = {missed / minutes:.0f} per minute")
+    mt = info.get("missed_ticks") or {}
+    if mt.get("logged"):
+        typ = ", ".join(f"{k} {v:.0f}" for k, v in mt["typical_us"].items())
+        print(f"  where the missed ticks' time went (last {mt['logged']} logged): largest excess over the "
+              f"typical {mt['largest_excess']}, median excess {mt['largest_excess_p50_us']:.0f} us; "
+              f"typical sections (us): {typ}")
     print(f"  safety: {info['safety']['latched'] and info['safety']['reason'] or 'ok'}; "
           f"rejected commands {info['counters']['commands_rejected']}")
 

@@ -50,7 +50,7 @@ from pdlor import messages as m
 from pdlor.config import from_mapping
 from pdlor.control.pipeline import PipelineConfig
 from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, ProtocolError
-from pdlor.robot_loop import ControlLoop, Hardware, LoopConfig, build_hardware
+from pdlor.robot_loop import TICK_SECTIONS, ControlLoop, Hardware, LoopConfig, build_hardware
 from pdlor.transport import DEFAULT_ENDPOINT, open_session
 
 _yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: None)
@@ -298,6 +298,52 @@ def _quantile(a_sorted: np.ndarray, q: float) -> float:
     return float(a_sorted[lo] + (a_sorted[hi] - a_sorted[lo]) * (x - lo))
 
 
+class MissLog:
+    """Where the time of the realtime loop's missed ticks went: each :data:`TICK_SECTIONS`
+    duration's typical value (an exponential average over ~100 ticks) and the last ``n``
+    missed ticks with how late they started and their section durations."""
+
+    def __init__(self, n: int = 64, alpha: float = 0.01) -> None:
+        self.typical_s = [0.0] * len(TICK_SECTIONS)
+        self.alpha = alpha
+        self.entries: collections.deque[tuple[int, float, float, tuple[float, ...]]] = collections.deque(maxlen=n)
+
+    def tick(self, sections_s: list[float]) -> None:
+        """Every tick: update the typical durations."""
+        a, t = self.alpha, self.typical_s
+        for i, v in enumerate(sections_s):
+            t[i] += a * (v - t[i])
+
+    def missed(self, tick: int, late_start_s: float, work_s: float, sections_s: list[float]) -> None:
+        self.entries.append((tick, late_start_s, work_s, tuple(sections_s)))
+
+    def summary(self, last: int = 8) -> dict[str, Any]:
+        """``typical_us`` per section; for the logged misses, the section that ran longest over
+        its typical duration (``late_start`` when the tick's start was later than that), and
+        the ``last`` few in full."""
+        names = TICK_SECTIONS
+        cause: collections.Counter[str] = collections.Counter()
+        excess_us: list[float] = []
+        for _, late, _, sec in self.entries:
+            ex = [v - t for v, t in zip(sec, self.typical_s, strict=True)]
+            i = max(range(len(ex)), key=ex.__getitem__)
+            if late > ex[i]:
+                cause["late_start"] += 1
+                excess_us.append(late * 1e6)
+            else:
+                cause[names[i]] += 1
+                excess_us.append(ex[i] * 1e6)
+        return {
+            "logged": len(self.entries),
+            "typical_us": {n: round(v * 1e6, 1) for n, v in zip(names, self.typical_s, strict=True)},
+            "largest_excess": dict(cause.most_common()),
+            "largest_excess_p50_us": round(float(np.median(excess_us)), 1) if excess_us else None,
+            "last": [{"tick": k, "start_late_us": round(late * 1e6, 1), "work_us": round(w * 1e6, 1),
+                      "sections_us": {n: round(v * 1e6, 1) for n, v in zip(names, sec, strict=True)}}
+                     for k, late, w, sec in list(self.entries)[-last:]],
+        }
+
+
 class Daemon:
     """The daemon process: hardware, loop, Zenoh session. :meth:`run` blocks until stopped."""
 
@@ -325,6 +371,7 @@ class Daemon:
         self.stats = LoopStats(cfg.stats_window)
         self.cmd_latency = LoopStats(4096)
         self.state_cmd_latency = LoopStats(4096)
+        self.misses = MissLog()
         """Command latency, client stamp -> the daemon takes the command (realtime: at the start of
         the next tick; lockstep: Zenoh's callback), same-host clients only."""
         self._pipeline_cfg = pipeline_cfg
@@ -566,6 +613,7 @@ class Daemon:
                              "workspace_max_b_m": list(sc.workspace_max_b_m)}
             out["sim_time_s"] = hw.clock.now_s() if hw is not None else None
         out["loop"] = self.stats.summary()
+        out["missed_ticks"] = self.misses.summary()
         taken = ("taken from Zenoh's FIFO by the loop: as it arrives while the loop spins "
                  "(spin_s), else when the loop wakes or starts its next tick")
         out["command_latency"] = _latency(self.cmd_latency, f"client stamp (CLOCK_MONOTONIC, same host) -> {taken}")
@@ -716,16 +764,20 @@ class Daemon:
                 log.warning("cannot run the loop under SCHED_FIFO %d: %s", self.cfg.rt_priority, e)
         deadline = clock()
         last_start = deadline
+        misses = self.misses
         while not self._stop.is_set():
             start = clock()
             with self._world_lock:
                 loop.tick()
             end = clock()
             self.stats.add(start - last_start, end - start)
+            misses.tick(loop.tick_sections_s)
             last_start = start
+            due = deadline
             deadline += period
             if end > deadline:
                 loop.counters.missed_deadlines += 1
+                misses.missed(loop.counters.ticks, max(0.0, start - due), end - start, loop.tick_sections_s)
                 if end > deadline + period:
                     deadline = end  # re-anchor: no burst of catch-up ticks
                     continue

@@ -24,6 +24,7 @@ import collections
 import dataclasses
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -233,6 +234,11 @@ class Counters:
 
 # ============================================================================ the loop
 
+TICK_SECTIONS = ("commands", "read", "pipeline", "command_arm", "advance", "publish")
+"""The phases of :meth:`ControlLoop.tick` whose durations it records (``tick_sections_s``):
+taking and applying commands, reading the devices, the control pipeline, commanding the arm
+(and the safety events), advancing the world (simulation), publishing."""
+
 
 @dataclass(frozen=True)
 class LoopConfig:
@@ -302,6 +308,8 @@ class ControlLoop:
         self.started = False
         self.stopped = False
         self.inbox: Callable[[], None] | None = None
+        self.tick_sections_s = [0.0] * len(TICK_SECTIONS)
+        """Durations of the last tick's :data:`TICK_SECTIONS` (s)."""
         """Called on the loop's thread at the start of every tick, before the queue is drained:
         a transport that buffers commands itself hands them over here (:meth:`submit`)."""
 
@@ -620,6 +628,8 @@ class ControlLoop:
         In simulation the devices are read once per tick, right after the world advanced (that
         state is published and is the next tick's input: nothing else moves the world); on
         real hardware they are read at the start of the tick."""
+        clock = time.perf_counter
+        t0 = clock()
         now = self.hw.clock.now_s()
         if self.inbox is not None:
             self.inbox()
@@ -629,13 +639,16 @@ class ControlLoop:
         reset = self._reset_requested
         if reset is not None and self._has_pstop:
             reset = self._reset_arm(reset)
+        t1 = clock()
         # 1. read the devices
         if self.hw.advance is None or not self._fresh:
             self._read_devices(now)
         self._fresh = False
         st = self._last_state
+        t2 = clock()
         # 2. pipeline: wrench processing, safety, controller, IK, ruckig
         out = self.pipe.tick(st if st is not None else _nan_state(now), self._last_wrench, now)
+        t3 = clock()
         self._last_out = out
         verdict = out.verdict
         latched = self.pipe.safety.latched
@@ -680,16 +693,27 @@ class ControlLoop:
                 self._arm.servo_joint(out.q_cmd_rad)
             except Exception as e:  # noqa: BLE001
                 log.debug("braking servo: %s", e)
+        t4 = clock()
         # 5. advance the world, then read it (simulation)
+        t5 = t4
         if self.hw.advance is not None:
             try:
                 self.hw.advance()
             except Exception as e:  # noqa: BLE001
                 self._device_failed("world", e, now)
+            t5 = clock()
             self._read_devices(self.hw.clock.now_s())
+        t6 = clock()
         self.counters.ticks += 1
         # 6. publish
         self._publish_tick(publish)
+        sec = self.tick_sections_s
+        sec[0] = t1 - t0
+        sec[1] = (t2 - t1) + (t6 - t5)
+        sec[2] = t3 - t2
+        sec[3] = t4 - t3
+        sec[4] = t5 - t4
+        sec[5] = clock() - t6
 
     def _reset_arm(self, reset: tuple[str, int]) -> tuple[str, int] | None:
         """Reset the arm's own protective stop. Returns ``reset`` when this tick may finish the

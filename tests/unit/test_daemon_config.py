@@ -75,3 +75,30 @@ def test_json_safe_keeps_json_types_and_replaces_the_rest() -> None:
                    "j": [1, 2.0], "k": [None], "3": {"x": "b'z'"}, "l": "True"}
     assert type(out["h"]) is float and type(out["i"]) is int
     json.dumps(out, allow_nan=False)  # strict JSON
+
+
+def test_miss_log_names_the_section_that_ran_over_or_a_late_start() -> None:
+    from pdlor.daemon import MissLog
+    from pdlor.robot_loop import TICK_SECTIONS
+
+    log = MissLog(n=4, alpha=0.5)
+    typical = [10e-6, 50e-6, 150e-6, 20e-6, 100e-6, 90e-6]
+    for _ in range(60):
+        log.tick(typical)
+    assert log.typical_s == pytest.approx(typical)
+    slow_pipeline = list(typical)
+    slow_pipeline[TICK_SECTIONS.index("pipeline")] += 3e-3
+    log.missed(100, 0.0, sum(slow_pipeline), slow_pipeline)
+    log.missed(101, 2e-3, sum(typical), typical)  # on time inside, but it started 2 ms late
+    slow_publish = list(typical)
+    slow_publish[TICK_SECTIONS.index("publish")] += 1e-3
+    log.missed(102, 1e-4, sum(slow_publish), slow_publish)
+    s = log.summary()
+    assert s["logged"] == 3
+    assert s["largest_excess"] == {"pipeline": 1, "late_start": 1, "publish": 1}
+    assert s["largest_excess_p50_us"] == pytest.approx(2000.0)
+    assert [e["tick"] for e in s["last"]] == [100, 101, 102]
+    assert s["last"][0]["sections_us"]["pipeline"] == pytest.approx(3150.0)
+    for k in range(10):  # the log keeps the last n
+        log.missed(200 + k, 0.0, 0.0, typical)
+    assert log.summary()["logged"] == 4

@@ -346,3 +346,29 @@ def test_an_arm_that_refuses_the_reset_keeps_the_stop_latched_with_its_reason() 
     run(loop, 2)
     assert not sink.states[-1].protective_stop
     loop.shutdown()
+
+
+def test_a_tick_records_where_its_time_went() -> None:
+    """tick_sections_s: every section measured, the slow one where it belongs, and together
+    no more than the tick took."""
+    import time
+
+    from pdlor.robot_loop import TICK_SECTIONS
+
+    loop, sink = make_loop()
+    run(loop, 3)
+    slow_sink_arm = sink.arm_state
+
+    def slow_publish(msg: m.ArmStateMsg) -> None:
+        time.sleep(0.003)
+        slow_sink_arm(msg)
+
+    sink.arm_state = slow_publish  # type: ignore[method-assign]
+    t = time.perf_counter()
+    loop.tick()
+    took = time.perf_counter() - t
+    sec = dict(zip(TICK_SECTIONS, loop.tick_sections_s, strict=True))
+    assert all(v >= 0.0 for v in sec.values())
+    assert sec["publish"] >= 0.003 and max(sec, key=sec.__getitem__) == "publish"
+    assert sum(sec.values()) <= took
+    loop.shutdown()
