@@ -171,6 +171,8 @@ INFO_MAX_WAIT_S = 0.25
 """Realtime: an info query waits at most this long for idle time in the loop (s)."""
 INFO_MARGIN_S = 0.0002
 """Realtime: an info reply is built only when the loop has its recent cost + this left (s)."""
+INFO_PENDING_MAX = 16
+"""Realtime: info queries taken from Zenoh's FIFO and not yet answered, at most."""
 
 PUBLISHED_STATES_KEPT = 256
 """Arm states whose publication time the sink remembers (0.5 s at 500 Hz): a command stamped
@@ -504,11 +506,12 @@ class Daemon:
         return taken
 
     def _wait_until(self, deadline: float, clock: Callable[[], float] = time.perf_counter) -> None:
-        """Realtime: idle until ``deadline`` (``clock`` seconds): forward the camera node's
-        frames, answer the pending info queries that fit, sleep until ``spin_s`` before the deadline, then spin. While spinning, commands are taken from Zenoh's FIFO as they arrive
-        (:meth:`_poll_commands`); between polls sched_yield gives the CPU to any other runnable
-        thread of this core. The spin keeps the CPU awake: a halted vCPU wakes late and runs
-        the next tick on cold caches."""
+        """Realtime: idle until ``deadline`` (``clock`` seconds). First forward the camera
+        node's frames and answer the pending info queries that fit, then sleep until
+        ``spin_s`` before the deadline, then spin. While spinning, commands are taken from
+        Zenoh's FIFO as they arrive (:meth:`_poll_commands`); between polls sched_yield gives
+        the CPU to any other runnable thread of this core. The spin keeps the CPU awake: a
+        halted vCPU wakes late and runs the next tick on cold caches."""
         self._forward_camera_frames()
         self._serve_info_queries(deadline, clock)
         remaining = deadline - clock() - self.cfg.spin_s
@@ -649,14 +652,16 @@ class Daemon:
 
     def _serve_info_queries(self, deadline: float, clock: Callable[[], float]) -> None:
         """Realtime, at the start of the loop's idle time: answer the pending info queries
-        that fit before ``deadline`` (the recent cost of one reply + ``INFO_MARGIN_S``), and any query that
-        has waited ``INFO_MAX_WAIT_S`` whatever the time left (an overloaded loop still
-        answers, at the price of a late tick)."""
+        that fit before ``deadline`` (the recent cost of one reply + ``INFO_MARGIN_S``), and
+        one query per idle time that has waited ``INFO_MAX_WAIT_S`` whatever the time left
+        (an overloaded loop still answers, at the price of a late tick). At most
+        ``INFO_PENDING_MAX`` queries are taken from Zenoh's FIFO; a client flooding info waits
+        on its own link."""
         sub = self._info_sub
         if sub is None:
             return
         pending = self._info_pending
-        while True:
+        while len(pending) < INFO_PENDING_MAX:
             try:
                 q = sub.try_recv()
             except Exception as e:  # noqa: BLE001 - undeclared at shutdown
@@ -665,11 +670,14 @@ class Daemon:
             if q is None:
                 break
             pending.append((clock(), q))
+        overdue_served = False
         while pending:
             now = clock()
             seen, q = pending[0]
-            if deadline - now < self._info_cost_s + INFO_MARGIN_S and now - seen < INFO_MAX_WAIT_S:
-                return
+            if deadline - now < self._info_cost_s + INFO_MARGIN_S:
+                if overdue_served or now - seen < INFO_MAX_WAIT_S:
+                    return
+                overdue_served = True
             pending.popleft()
             self._on_info(q)
             self._info_cost_s = 0.8 * self._info_cost_s + 0.2 * (clock() - now)

@@ -178,3 +178,36 @@ def test_info_queries_are_answered_in_the_loops_idle_time(tcp_port) -> None:
         assert "state_to_command_latency" in got[0] and "command_latency" in got[0]
     finally:
         d.close()
+
+
+def test_overdue_info_queries_are_answered_one_per_idle_time(tcp_port) -> None:
+    """A flood of info queries on a loop with no idle time costs it one reply per period."""
+    import zenoh
+
+    from pdlor.daemon import INFO_MAX_WAIT_S
+    from pdlor.transport import open_session
+
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    d = Daemon(DaemonConfig(robot_id="flood", listen=(ep,), hardware="fake", camera=False))
+    d.open()
+    try:
+        clock = time.perf_counter
+        with open_session(connect=[ep]) as s:
+            time.sleep(0.5)
+            replies = [s.get(d.keys.info, handler=zenoh.handlers.FifoChannel(4), timeout=20.0) for _ in range(5)]
+            t_end = clock() + 10.0
+            while len(d._info_pending) < 5 and clock() < t_end:
+                d._serve_info_queries(clock(), clock)  # no time left: only taken, not answered
+                time.sleep(0.001)
+            assert len(d._info_pending) == 5
+            time.sleep(INFO_MAX_WAIT_S + 0.05)  # all five are overdue now
+            for left in (4, 3, 2, 1, 0):
+                d._serve_info_queries(clock(), clock)
+                assert len(d._info_pending) == left
+            got = []
+            for r in replies:
+                rep = r.recv()
+                got.append(m.decode(rep.ok.payload.to_bytes(), m.MsgType.INFO).info["robot_id"])
+            assert got == ["flood"] * 5
+    finally:
+        d.close()
