@@ -303,12 +303,15 @@ def _quantile(a_sorted: np.ndarray, q: float) -> float:
 class MissLog:
     """Where the time of the realtime loop's missed ticks went: each :data:`TICK_SECTIONS`
     duration's typical value (an exponential average over ~100 ticks) and the last ``n``
-    missed ticks with how late they started and their section durations."""
+    missed ticks with how late they started, their section durations and what made them late:
+    the section that ran longest over its typical duration, or ``late_start`` when the tick
+    started later than that (judged when the miss happens, against the typical values then)."""
 
     def __init__(self, n: int = 64, alpha: float = 0.01) -> None:
         self.typical_s = [0.0] * len(TICK_SECTIONS)
         self.alpha = alpha
-        self.entries: collections.deque[tuple[int, float, float, tuple[float, ...]]] = collections.deque(maxlen=n)
+        self.entries: collections.deque[tuple[int, float, float, tuple[float, ...], str, float]] = \
+            collections.deque(maxlen=n)
 
     def tick(self, sections_s: list[float]) -> None:
         """Every tick: update the typical durations."""
@@ -317,32 +320,27 @@ class MissLog:
             t[i] += a * (v - t[i])
 
     def missed(self, tick: int, late_start_s: float, work_s: float, sections_s: list[float]) -> None:
-        self.entries.append((tick, late_start_s, work_s, tuple(sections_s)))
+        ex = [v - t for v, t in zip(sections_s, self.typical_s, strict=True)]
+        i = max(range(len(ex)), key=ex.__getitem__)
+        cause, excess = ("late_start", late_start_s) if late_start_s > ex[i] else (TICK_SECTIONS[i], ex[i])
+        self.entries.append((tick, late_start_s, work_s, tuple(sections_s), cause, excess))
 
     def summary(self, last: int = 8) -> dict[str, Any]:
-        """``typical_us`` per section; for the logged misses, the section that ran longest over
-        its typical duration (``late_start`` when the tick's start was later than that), and
-        the ``last`` few in full."""
+        """``typical_us`` per section; how many logged misses each cause made late
+        (``largest_excess``) with the median excess; the ``last`` few in full."""
         names = TICK_SECTIONS
-        cause: collections.Counter[str] = collections.Counter()
-        excess_us: list[float] = []
-        for _, late, _, sec in self.entries:
-            ex = [v - t for v, t in zip(sec, self.typical_s, strict=True)]
-            i = max(range(len(ex)), key=ex.__getitem__)
-            if late > ex[i]:
-                cause["late_start"] += 1
-                excess_us.append(late * 1e6)
-            else:
-                cause[names[i]] += 1
-                excess_us.append(ex[i] * 1e6)
+        entries = list(self.entries)
+        cause = collections.Counter(e[4] for e in entries)
+        excess_us = sorted(e[5] * 1e6 for e in entries)
         return {
-            "logged": len(self.entries),
+            "logged": len(entries),
             "typical_us": {n: round(v * 1e6, 1) for n, v in zip(names, self.typical_s, strict=True)},
             "largest_excess": dict(cause.most_common()),
-            "largest_excess_p50_us": round(float(np.median(excess_us)), 1) if excess_us else None,
+            "largest_excess_p50_us": round(_quantile(np.asarray(excess_us), 0.5), 1) if excess_us else None,
             "last": [{"tick": k, "start_late_us": round(late * 1e6, 1), "work_us": round(w * 1e6, 1),
+                      "cause": c, "excess_us": round(x * 1e6, 1),
                       "sections_us": {n: round(v * 1e6, 1) for n, v in zip(names, sec, strict=True)}}
-                     for k, late, w, sec in list(self.entries)[-last:]],
+                     for k, late, w, sec, c, x in entries[-last:]],
         }
 
 
@@ -364,6 +362,7 @@ class Daemon:
         self._camera_sub: Any = None
         self._info_pending: collections.deque[tuple[float, Any]] = collections.deque()
         self._info_cost_s = 0.001
+        self._info_costs: collections.deque[float] = collections.deque([0.001], maxlen=8)
         self._hw: Hardware | None = None
         self._session: Any = None
         self._decls: list[Any] = []
@@ -652,7 +651,7 @@ class Daemon:
 
     def _serve_info_queries(self, deadline: float, clock: Callable[[], float]) -> None:
         """Realtime, at the start of the loop's idle time: answer the pending info queries
-        that fit before ``deadline`` (the recent cost of one reply + ``INFO_MARGIN_S``), and
+        that fit before ``deadline`` (the median cost of the last 8 replies + ``INFO_MARGIN_S``), and
         one query per idle time that has waited ``INFO_MAX_WAIT_S`` whatever the time left
         (an overloaded loop still answers, at the price of a late tick). At most
         ``INFO_PENDING_MAX`` queries are taken from Zenoh's FIFO; a client flooding info waits
@@ -680,7 +679,9 @@ class Daemon:
                 overdue_served = True
             pending.popleft()
             self._on_info(q)
-            self._info_cost_s = 0.8 * self._info_cost_s + 0.2 * (clock() - now)
+            costs = self._info_costs
+            costs.append(clock() - now)
+            self._info_cost_s = sorted(costs)[len(costs) // 2]  # the median: one stall does not count
 
     def _on_step(self, query: Any) -> None:
         if not self.lockstep:

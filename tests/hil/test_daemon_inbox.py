@@ -88,20 +88,24 @@ def test_commands_are_taken_while_the_loop_waits_and_applied_at_the_next_tick(tc
             sender.start()
             time.sleep(1.0)
             per_tick: list[int] = []
+            waits: list[int] = []
             t_end = time.monotonic() + 30.0
             while loop.counters.commands_accepted < n and time.monotonic() < t_end:
                 before = loop.counters.commands_accepted
                 d._wait_until(time.perf_counter() + 0.01)  # spins the whole 10 ms
                 assert loop.counters.commands_accepted == before  # taken, not applied
                 waiting = cap - loop.queue_room()
+                waits.append(waiting)
                 loop.tick()
                 per_tick.append(loop.counters.commands_accepted - before)
-                assert per_tick[-1] == waiting  # the tick applied what the wait took
+                # the tick applied what the wait took, and its own inbox what was left of a queue
+                assert waiting <= per_tick[-1] <= cap
             sender.join(timeout=10.0)
         k = loop.counters
         assert k.commands_accepted == n, (k.commands_accepted, per_tick)
         assert k.queue_overflows == 0 and k.commands_rejected == 0
         assert per_tick[0] == cap and max(per_tick) <= cap
+        assert waits[0] > 0  # the wait itself took commands from the full FIFO
         ac = loop.pipe.cfg.admittance
         k_last = np.asarray(ac.k_min) + actions[-1] * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
         np.testing.assert_allclose(loop.pipe.admittance.stiffness, k_last)
