@@ -20,12 +20,13 @@ Zenoh's FIFO as it arrives, and the daemon's latency statistics end at arrival):
 With ``--spin-s 0.0002`` (the daemon's default pacing) commands that arrive while the loop
 sleeps wait until it wakes, and both latencies include that wait.
 
-    .venv/bin/python bench/bench_roundtrip.py [--n 2000] [--spin-s 0.002]
+    .venv/bin/python bench/bench_roundtrip.py [--n 2000] [--spin-s 0.002] [--client-wait spin]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import threading
 import time
 
@@ -50,6 +51,8 @@ def main() -> None:
     p.add_argument("--n", type=int, default=2000)
     p.add_argument("--hardware", default="sim", choices=["sim", "fake"])
     p.add_argument("--spin-s", type=float, default=0.002, help="daemon [daemon] spin_s")
+    p.add_argument("--client-wait", choices=["block", "spin"], default="block",
+                   help="how the client waits for the next state: an Event (block) or busy-waiting (spin)")
     a = p.parse_args()
     n = min(a.n, 4096)  # the daemon's latency windows hold 4096 samples
     with Daemon("--hardware", a.hardware, "--clock", "realtime", "--no-camera",
@@ -64,17 +67,24 @@ def main() -> None:
             latest[0] = s
             ev.set()
 
+        def next_state() -> m.ArmStateMsg:
+            if a.client_wait == "spin":
+                last, t_end = latest[0], time.monotonic() + 1.0
+                while latest[0] is last and time.monotonic() < t_end:
+                    os.sched_yield()
+            else:
+                ev.clear()
+                ev.wait(1.0)
+            return latest[0]
+
         unsub = c.subscribe_state(on_state)
         # state N -> servo command stamped now (one-way, measured by the daemon)
         for _ in range(n):
-            ev.clear()
-            ev.wait(1.0)
+            next_state()
             c.servo_joint(q)
         # state N -> servo command stamped with state N's stamp (measured by the daemon)
         for _ in range(n):
-            ev.clear()
-            ev.wait(1.0)
-            c.command(m.ServoJoint(q), stamp_s=latest[0].stamp_s)
+            c.command(m.ServoJoint(q), stamp_s=next_state().stamp_s)
         unsub()
         info = c.info()
         one_way, s2c = info["command_latency"], info["state_to_command_latency"]
@@ -90,7 +100,8 @@ def main() -> None:
             t = time.perf_counter()
             c.info()
             q_rtt.append(time.perf_counter() - t)
-    print(f"pdlor daemon ({a.hardware}, realtime 500 Hz, spin_s {a.spin_s:g}) <-> client over Zenoh on 127.0.0.1")
+    print(f"pdlor daemon ({a.hardware}, realtime 500 Hz, spin_s {a.spin_s:g}) <-> client over Zenoh on 127.0.0.1 "
+          f"(client waits for states: {a.client_wait})")
     print(f"  command one-way (client put -> taken by the loop):      {stat(one_way)}")
     print(f"  state -> command (state published -> command taken):    {stat(s2c)}")
     print(f"  state -> command -> ack (includes the wait for the tick): {pct(rtt)}")

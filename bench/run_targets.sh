@@ -28,6 +28,7 @@ run loop_position  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --mo
 run loop_info      "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --info-hz 10
 run loop_camera    "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --camera
 run roundtrip      "$PY" bench/bench_roundtrip.py
+run roundtrip_spin "$PY" bench/bench_roundtrip.py --client-wait spin
 run control_tick   "$PY" bench/bench_control_tick.py
 run tick_gap       "$PY" bench/bench_tick_gap.py
 run lockstep       "$PY" bench/bench_lockstep.py
