@@ -26,8 +26,6 @@ sleeps wait until it wakes, and both latencies include that wait.
 from __future__ import annotations
 
 import argparse
-import os
-import threading
 import time
 
 import numpy as np
@@ -52,7 +50,8 @@ def main() -> None:
     p.add_argument("--hardware", default="sim", choices=["sim", "fake"])
     p.add_argument("--spin-s", type=float, default=0.002, help="daemon [daemon] spin_s")
     p.add_argument("--client-wait", choices=["block", "spin"], default="block",
-                   help="how the client waits for the next state: an Event (block) or busy-waiting (spin)")
+                   help="how the client waits for the next state: RobotClient.next_state on a condition "
+                        "(block) or busy-waiting (spin)")
     a = p.parse_args()
     n = min(a.n, 4096)  # the daemon's latency windows hold 4096 samples
     with Daemon("--hardware", a.hardware, "--clock", "realtime", "--no-camera",
@@ -60,32 +59,14 @@ def main() -> None:
             RobotClient.connect(d.robot_id, [d.endpoint]) as c:
         st = c.wait_state()
         q = st.q_rad.copy()
-        latest: list[m.ArmStateMsg] = [st]
-        ev = threading.Event()
-
-        def on_state(s: m.ArmStateMsg) -> None:
-            latest[0] = s
-            ev.set()
-
-        def next_state() -> m.ArmStateMsg:
-            if a.client_wait == "spin":
-                last, t_end = latest[0], time.monotonic() + 1.0
-                while latest[0] is last and time.monotonic() < t_end:
-                    os.sched_yield()
-            else:
-                ev.clear()
-                ev.wait(1.0)
-            return latest[0]
-
-        unsub = c.subscribe_state(on_state)
+        busy = a.client_wait == "spin"
         # state N -> servo command stamped now (one-way, measured by the daemon)
         for _ in range(n):
-            next_state()
+            c.next_state(busy_wait=busy)
             c.servo_joint(q)
         # state N -> servo command stamped with state N's stamp (measured by the daemon)
         for _ in range(n):
-            c.command(m.ServoJoint(q), stamp_s=next_state().stamp_s)
-        unsub()
+            c.command(m.ServoJoint(q), stamp_s=c.next_state(busy_wait=busy).stamp_s)
         info = c.info()
         one_way, s2c = info["command_latency"], info["state_to_command_latency"]
         # state -> command -> ack (applied at the next tick)

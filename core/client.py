@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -44,6 +45,8 @@ from pdlor.errors import (
 )
 from pdlor.geometry import Pose
 from pdlor.transport import DEFAULT_ENDPOINT, open_session
+
+_yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: time.sleep(0))
 
 _ERROR_TYPES: dict[int, type[PdlorError]] = {
     m.ErrorCode.MALFORMED: ProtocolError,
@@ -83,6 +86,7 @@ class RobotClient:
         self._lock = threading.Lock()
         self._state: m.ArmStateMsg | None = None
         self._wrench: m.WrenchMsg | None = None
+        self._next_last: m.ArmStateMsg | None = None
         self._safety: m.SafetyStatusMsg | None = None
         self._events: list[m.SafetyStatusMsg] = []
         self._state_cond = threading.Condition(self._lock)
@@ -298,6 +302,40 @@ class RobotClient:
                                              f"{'' if self._alive else ' (daemon gone)'}")
                 self._state_cond.wait(left)
             return self._state
+
+    def next_state(self, timeout_s: float = 1.0, busy_wait: bool = False) -> m.ArmStateMsg:
+        """The arm state after the one this method returned last (on the first call: after
+        the latest received), waiting up to ``timeout_s``: a policy loop calls it once per
+        step and never sees a state twice, nor waits when the next one is already here.
+
+        ``busy_wait``: spin (``sched_yield``) instead of sleeping on a condition: the state's
+        callback then wakes nobody, which takes the client's thread hand-off off the
+        state -> command round trip (``bench_roundtrip.py --client-wait spin``), at the price
+        of a core. Raises DeviceTimeoutError when no new state comes in time."""
+        last = self._next_last if self._next_last is not None else self._state
+        deadline = time.monotonic() + timeout_s
+        if busy_wait:
+            while True:
+                st = self._state
+                if st is not None and st is not last:
+                    break
+                if time.monotonic() >= deadline:
+                    raise self._no_state(timeout_s)
+                _yield_cpu()
+        else:
+            with self._state_cond:
+                while self._state is None or self._state is last:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise self._no_state(timeout_s)
+                    self._state_cond.wait(left)
+                st = self._state
+        self._next_last = st
+        return st
+
+    def _no_state(self, timeout_s: float) -> DeviceTimeoutError:
+        return DeviceTimeoutError(f"no new arm state from {self.robot_id!r} within {timeout_s:g} s"
+                                  f"{'' if self._alive else ' (daemon gone)'}")
 
     def subscribe_state(self, callback: Callable[[m.ArmStateMsg], None]) -> Callable[[], None]:
         """Call ``callback(state)`` on every arm state (Zenoh thread). Returns an unsubscribe."""

@@ -56,6 +56,41 @@ def test_state_stream_carries_every_tick(rt_daemon) -> None:
     assert w is not None and w.ft_frame == "ft_sensor" and np.all(np.isfinite(w.wrench_ctrl))
 
 
+@pytest.mark.parametrize("busy_wait", [False, True])
+def test_next_state_returns_each_new_state_once(rt_daemon, busy_wait: bool) -> None:
+    """A policy loop's next_state: always a newer state than it returned last, at once
+    when one is already here; an answer stamped with it counts as state -> command."""
+    with rt_daemon.client() as c:
+        c.wait_state()
+        got = [c.next_state(busy_wait=busy_wait) for _ in range(20)]
+        ticks = [s.tick for s in got]
+        assert all(b > a for a, b in zip(ticks, ticks[1:], strict=False)), ticks
+        time.sleep(0.05)  # ~25 states arrive meanwhile: the next call returns the newest at once
+        t = time.monotonic()
+        st = c.next_state(busy_wait=busy_wait)
+        assert st.tick > ticks[-1] + 5 and time.monotonic() - t < 0.5
+        before = c.info()["state_to_command_latency"]["samples"]
+        c.command(m.Stiffness(np.full(6, 0.5)), stamp_s=st.stamp_s)
+        t_end = time.monotonic() + 5.0
+        while c.info()["state_to_command_latency"]["samples"] == before and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert c.info()["state_to_command_latency"]["samples"] == before + 1
+
+
+def test_next_state_times_out_without_new_states(ls_daemon) -> None:
+    """A lockstep daemon publishes nothing between steps: next_state raises in time."""
+    from pdlor.errors import DeviceTimeoutError
+
+    with ls_daemon.client() as c:
+        c.step(1)
+        time.sleep(0.3)  # the state the step published has arrived; no other comes
+        for busy in (False, True):
+            t = time.monotonic()
+            with pytest.raises(DeviceTimeoutError, match="no new arm state"):
+                c.next_state(timeout_s=0.2, busy_wait=busy)
+            assert time.monotonic() - t < 2.0
+
+
 def test_move_joint_and_move_pose_verified_through_the_state(rt_daemon) -> None:
     with rt_daemon.client() as c:
         st = c.wait_state()
