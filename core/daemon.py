@@ -493,11 +493,7 @@ class Daemon:
         n = room if limit is None else min(limit, room)
         taken = 0
         while taken < n:
-            try:
-                sample = sub.try_recv()
-            except Exception as e:  # noqa: BLE001 - undeclared at shutdown, or a closed session
-                log.debug("command subscriber: %s", e)
-                break
+            sample = _try_take(sub, "command subscriber")
             if sample is None:
                 break
             taken += 1
@@ -640,19 +636,15 @@ class Daemon:
         if sub is None:
             return
         for _ in range(16):
-            try:
-                sample = sub.try_recv()
-            except Exception as e:  # noqa: BLE001 - undeclared at shutdown
-                log.debug("camera subscriber: %s", e)
-                return
+            sample = _try_take(sub, "camera subscriber")
             if sample is None:
                 return
             self._on_camera_node(sample)
 
     def _serve_info_queries(self, deadline: float, clock: Callable[[], float]) -> None:
         """Realtime, at the start of the loop's idle time: answer the pending info queries
-        that fit before ``deadline`` (the median cost of the last 8 replies + ``INFO_MARGIN_S``), and
-        one query per idle time that has waited ``INFO_MAX_WAIT_S`` whatever the time left
+        that fit before ``deadline`` (the median cost of the last 8 replies +
+        ``INFO_MARGIN_S``), and one query per idle time that has waited ``INFO_MAX_WAIT_S`` whatever the time left
         (an overloaded loop still answers, at the price of a late tick). At most
         ``INFO_PENDING_MAX`` queries are taken from Zenoh's FIFO; a client flooding info waits
         on its own link."""
@@ -661,11 +653,7 @@ class Daemon:
             return
         pending = self._info_pending
         while len(pending) < INFO_PENDING_MAX:
-            try:
-                q = sub.try_recv()
-            except Exception as e:  # noqa: BLE001 - undeclared at shutdown
-                log.debug("info queryable: %s", e)
-                break
+            q = _try_take(sub, "info queryable")
             if q is None:
                 break
             pending.append((clock(), q))
@@ -908,6 +896,16 @@ class Daemon:
             if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:
                 self._render_and_publish(cam)
         return loop.step_reply().encode()
+
+
+def _try_take(fifo: Any, what: str) -> Any:
+    """The next sample (or query) waiting in a Zenoh FIFO handler; None when it is empty, or
+    undeclared (at shutdown, or a closed session: logged)."""
+    try:
+        return fifo.try_recv()
+    except Exception as e:  # noqa: BLE001
+        log.debug("%s: %s", what, e)
+        return None
 
 
 def _latency(stats: LoopStats, note: str) -> dict[str, Any]:

@@ -308,10 +308,10 @@ class ControlLoop:
         self.started = False
         self.stopped = False
         self.inbox: Callable[[], None] | None = None
-        self.tick_sections_s = [0.0] * len(TICK_SECTIONS)
-        """Durations of the last tick's :data:`TICK_SECTIONS` (s)."""
         """Called on the loop's thread at the start of every tick, before the queue is drained:
         a transport that buffers commands itself hands them over here (:meth:`submit`)."""
+        self.tick_sections_s = [0.0] * len(TICK_SECTIONS)
+        """Durations of the last tick's :data:`TICK_SECTIONS` (s)."""
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
