@@ -777,7 +777,8 @@ class Daemon:
                 misses.missed(loop.counters.ticks, max(0.0, start - due), end - start, loop.tick_sections_s)
                 if end > deadline + period:
                     deadline = end  # re-anchor: no burst of catch-up ticks
-                    continue
+            # (after a re-anchor the deadline is now: no sleep, no spin, but frames still go
+            # out and an overdue info query is answered, however overloaded the loop is)
             self._wait_until(deadline, clock)
         if self._camera_thread is not None:
             self._camera_thread.join(timeout=2.0)

@@ -215,3 +215,32 @@ def test_overdue_info_queries_are_answered_one_per_idle_time(tcp_port) -> None:
             assert got == ["flood"] * 5
     finally:
         d.close()
+
+
+def test_an_overloaded_loop_still_answers_info(tcp_port) -> None:
+    """Every tick takes more than two periods (a fake arm whose read takes 5 ms at 500 Hz),
+    so the loop re-anchors after each one and never idles: info is still answered (the
+    overdue rule), and the loop counts its misses."""
+    ep = f"tcp/127.0.0.1:{tcp_port}"
+    d = Daemon(DaemonConfig(robot_id="overload", listen=(ep,), hardware="fake", camera=False))
+    d.open()
+    arm = d.loop._arm  # the fake arm behind the loop
+    read = arm.read
+
+    def slow_read():  # noqa: ANN202
+        time.sleep(0.005)
+        return read()
+
+    arm.read = slow_read
+    t = threading.Thread(target=d.run, daemon=True)
+    t.start()
+    try:
+        with RobotClient.connect("overload", [ep], timeout_s=10.0) as c:
+            info = c.info(timeout_s=5.0)
+        assert info["counters"]["missed_deadlines"] > 0
+        assert info["loop"]["work_p50_us"] > 4000.0
+        assert info["missed_ticks"]["logged"] > 0 and "read" in info["missed_ticks"]["largest_excess"]
+    finally:
+        d.request_stop()
+        t.join(timeout=10.0)
+        d.close()
