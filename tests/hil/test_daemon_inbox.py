@@ -34,6 +34,22 @@ def _connect(d: Daemon, robot_id: str, ep: str) -> RobotClient:
     return box[0]
 
 
+def _burst(loop, c: RobotClient) -> tuple[list[np.ndarray], threading.Thread]:
+    """Start sending three queues' worth of distinct stiffness actions from ``c``."""
+    n = 3 * loop.cfg.command_queue_size
+    actions = [np.full(6, (i + 1) / n) for i in range(n)]
+    sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
+    sender.start()
+    return actions, sender
+
+
+def _assert_in_force(loop, action: np.ndarray) -> None:
+    """The stiffness the loop applies is the one ``action`` maps to (the last one sent)."""
+    ac = loop.pipe.cfg.admittance
+    k = np.asarray(ac.k_min) + action * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
+    np.testing.assert_allclose(loop.pipe.admittance.stiffness, k)
+
+
 def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) -> None:
     ep = f"tcp/127.0.0.1:{tcp_port}"
     d = Daemon(DaemonConfig(robot_id="inbox", listen=(ep,), hardware="fake", camera=False))
@@ -42,11 +58,9 @@ def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) 
         loop = d.loop
         assert loop is not None and loop.inbox is not None
         cap = loop.cfg.command_queue_size
-        n = 3 * cap
-        actions = [np.full(6, (i + 1) / n) for i in range(n)]
         with _connect(d, "inbox", ep) as c:
-            sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
-            sender.start()
+            actions, sender = _burst(loop, c)
+            n = len(actions)
             time.sleep(1.0)
             # the loop has not ticked: nothing was taken, however many arrived
             assert loop.counters.commands_accepted == 0
@@ -64,9 +78,7 @@ def test_a_burst_waits_in_the_fifo_and_every_command_applies_in_order(tcp_port) 
         assert max(per_tick) <= cap
         assert per_tick[0] == cap  # the first tick takes a full queue from the burst
         # in order: the last action sent is the one in force
-        ac = loop.pipe.cfg.admittance
-        k_last = np.asarray(ac.k_min) + actions[-1] * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
-        np.testing.assert_allclose(loop.pipe.admittance.stiffness, k_last)
+        _assert_in_force(loop, actions[-1])
     finally:
         d.close()
 
@@ -81,11 +93,9 @@ def test_commands_are_taken_while_the_loop_waits_and_applied_at_the_next_tick(tc
         loop = d.loop
         assert loop is not None
         cap = loop.cfg.command_queue_size
-        n = 3 * cap
-        actions = [np.full(6, (i + 1) / n) for i in range(n)]
         with _connect(d, "intake", ep) as c:
-            sender = threading.Thread(target=lambda: [c.set_stiffness(a) for a in actions], daemon=True)
-            sender.start()
+            actions, sender = _burst(loop, c)
+            n = len(actions)
             time.sleep(1.0)
             per_tick: list[int] = []
             waits: list[int] = []
@@ -106,9 +116,7 @@ def test_commands_are_taken_while_the_loop_waits_and_applied_at_the_next_tick(tc
         assert k.queue_overflows == 0 and k.commands_rejected == 0
         assert per_tick[0] == cap and max(per_tick) <= cap
         assert waits[0] > 0  # the wait itself took commands from the full FIFO
-        ac = loop.pipe.cfg.admittance
-        k_last = np.asarray(ac.k_min) + actions[-1] * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
-        np.testing.assert_allclose(loop.pipe.admittance.stiffness, k_last)
+        _assert_in_force(loop, actions[-1])
     finally:
         d.close()
 
