@@ -4,7 +4,9 @@ and pose offsets at 50 Hz (IK + ruckig every tick), camera off unless ``--camera
 
 Prints the tick period (start to start) p50/p99/max, the loop's work per tick p50/p99, and
 missed deadlines (a tick that ended after the next deadline) per minute, from the daemon's own
-statistics (info reply).
+statistics (info reply), where the missed ticks' time went, and the loop thread's account from
+the kernel's scheduler (on-CPU time, run-queue wait): a miss that the run queue does not
+explain lost its CPU below the kernel.
 
     .venv/bin/python bench/bench_loop.py               # 15 s
     .venv/bin/python bench/bench_loop.py --duration-s 60
@@ -96,6 +98,15 @@ def main() -> None:
         print(f"  where the missed ticks' time went (last {mt['logged']} logged): largest excess over the "
               f"typical {mt['largest_excess']}, median excess {mt['largest_excess_p50_us']:.0f} us; "
               f"typical sections (us): {typ}")
+    lt0, lt1 = base.get("loop_thread") or {}, info.get("loop_thread") or {}
+    if lt0.get("run_queue_wait_s") is not None and lt1.get("run_queue_wait_s") is not None:
+        print(f"  loop thread, as the kernel's scheduler saw it: on a CPU {lt1['on_cpu_s'] - lt0['on_cpu_s']:.2f} s "
+              f"of {a.duration_s:g} s, waited {(lt1['run_queue_wait_s'] - lt0['run_queue_wait_s']) * 1e3:.1f} ms "
+              f"on the run queue, {lt1['involuntary_switches'] - lt0['involuntary_switches']} involuntary switches")
+        if mt.get("scheduler_reported"):
+            print(f"  the run queue explains {mt['run_queue_explains']} of {mt['scheduler_reported']} logged misses "
+                  f"(median run-queue wait in a missed tick's window {mt['run_queue_wait_p50_us']:.0f} us); "
+                  "the rest lost the CPU below the kernel (the hypervisor)")
     print(f"  safety: {info['safety']['latched'] and info['safety']['reason'] or 'ok'}; "
           f"rejected commands {info['counters']['commands_rejected']}")
 

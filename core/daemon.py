@@ -51,6 +51,7 @@ from pdlor.config import from_mapping
 from pdlor.control.pipeline import PipelineConfig
 from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, ProtocolError
 from pdlor.robot_loop import TICK_SECTIONS, ControlLoop, Hardware, LoopConfig, build_hardware
+from pdlor.thread_sched import ThreadSchedClock
 from pdlor.transport import DEFAULT_ENDPOINT, open_session
 
 _yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: None)
@@ -310,7 +311,8 @@ class MissLog:
     def __init__(self, n: int = 64, alpha: float = 0.01) -> None:
         self.typical_s = [0.0] * len(TICK_SECTIONS)
         self.alpha = alpha
-        self.entries: collections.deque[tuple[int, float, float, tuple[float, ...], str, float]] = \
+        self.entries: collections.deque[
+            tuple[int, float, float, tuple[float, ...], str, float, tuple[float, float, float]]] = \
             collections.deque(maxlen=n)
 
     def tick(self, sections_s: list[float]) -> None:
@@ -319,11 +321,16 @@ class MissLog:
         for i, v in enumerate(sections_s):
             t[i] += a * (v - t[i])
 
-    def missed(self, tick: int, late_start_s: float, work_s: float, sections_s: list[float]) -> None:
+    def missed(self, tick: int, late_start_s: float, work_s: float, sections_s: list[float],
+               run_queue_s: float = math.nan, on_cpu_s: float = math.nan, window_s: float = math.nan) -> None:
+        """``run_queue_s`` / ``on_cpu_s``: the loop thread's run-queue wait and on-CPU time
+        (:class:`~pdlor.thread_sched.ThreadSchedClock`) over ``window_s``, from the previous
+        tick's start to this tick's end (NaN where the kernel does not say)."""
         ex = [v - t for v, t in zip(sections_s, self.typical_s, strict=True)]
         i = max(range(len(ex)), key=ex.__getitem__)
         cause, excess = ("late_start", late_start_s) if late_start_s > ex[i] else (TICK_SECTIONS[i], ex[i])
-        self.entries.append((tick, late_start_s, work_s, tuple(sections_s), cause, excess))
+        self.entries.append((tick, late_start_s, work_s, tuple(sections_s), cause, excess,
+                             (run_queue_s, on_cpu_s, window_s)))
 
     def summary(self, last: int = 8) -> dict[str, Any]:
         """``typical_us`` per section; how many logged misses each cause made late
@@ -332,16 +339,29 @@ class MissLog:
         entries = list(self.entries)
         cause = collections.Counter(e[4] for e in entries)
         excess_us = sorted(e[5] * 1e6 for e in entries)
+        known = [e for e in entries if math.isfinite(e[6][0])]
+        waits_us = sorted(e[6][0] * 1e6 for e in known)
         return {
             "logged": len(entries),
             "typical_us": {n: round(v * 1e6, 1) for n, v in zip(names, self.typical_s, strict=True)},
             "largest_excess": dict(cause.most_common()),
             "largest_excess_p50_us": round(_quantile(np.asarray(excess_us), 0.5), 1) if excess_us else None,
+            # Misses whose lateness this kernel's scheduler explains (the loop thread waited on
+            # the run queue for at least half the excess), of those the kernel reported on.
+            "scheduler_reported": len(known),
+            "run_queue_explains": sum(1 for e in known if e[6][0] >= 0.5 * e[5]),
+            "run_queue_wait_p50_us": round(_quantile(np.asarray(waits_us), 0.5), 1) if waits_us else None,
             "last": [{"tick": k, "start_late_us": round(late * 1e6, 1), "work_us": round(w * 1e6, 1),
                       "cause": c, "excess_us": round(x * 1e6, 1),
-                      "sections_us": {n: round(v * 1e6, 1) for n, v in zip(names, sec, strict=True)}}
-                     for k, late, w, sec, c, x in entries[-last:]],
+                      "sections_us": {n: round(v * 1e6, 1) for n, v in zip(names, sec, strict=True)},
+                      "window_us": _us_or_none(win), "on_cpu_us": _us_or_none(cpu),
+                      "run_queue_wait_us": _us_or_none(rq)}
+                     for k, late, w, sec, c, x, (rq, cpu, win) in entries[-last:]],
         }
+
+
+def _us_or_none(x_s: float) -> float | None:
+    return round(x_s * 1e6, 1) if math.isfinite(x_s) else None
 
 
 class Daemon:
@@ -373,6 +393,7 @@ class Daemon:
         self.cmd_latency = LoopStats(4096)
         self.state_cmd_latency = LoopStats(4096)
         self.misses = MissLog()
+        self._loop_sched: ThreadSchedClock | None = None
         """Command latency, client stamp -> the daemon takes the command (realtime: at the start of
         the next tick; lockstep: Zenoh's callback), same-host clients only."""
         self._pipeline_cfg = pipeline_cfg
@@ -612,6 +633,8 @@ class Daemon:
             out["sim_time_s"] = hw.clock.now_s() if hw is not None else None
         out["loop"] = self.stats.summary()
         out["missed_ticks"] = self.misses.summary()
+        sched = self._loop_sched
+        out["loop_thread"] = sched.snapshot() if sched is not None else None
         taken = ("taken from Zenoh's FIFO by the loop: as it arrives while the loop spins "
                  "(spin_s), else when the loop wakes or starts its next tick")
         out["command_latency"] = _latency(self.cmd_latency, f"client stamp (CLOCK_MONOTONIC, same host) -> {taken}")
@@ -759,27 +782,37 @@ class Daemon:
                                       os.sched_param(self.cfg.rt_priority))
             except (OSError, AttributeError) as e:
                 log.warning("cannot run the loop under SCHED_FIFO %d: %s", self.cfg.rt_priority, e)
+        # The kernel's account of this thread (on CPU, waiting on the run queue), read at each
+        # tick's start: a missed tick says whether this kernel's scheduler took the CPU away.
+        sched = self._loop_sched = ThreadSchedClock()
         deadline = clock()
         last_start = deadline
+        last_sched = sched.read()
         misses = self.misses
         while not self._stop.is_set():
             start = clock()
+            at_start = sched.read()
             with self._world_lock:
                 loop.tick()
             end = clock()
             self.stats.add(start - last_start, end - start)
             misses.tick(loop.tick_sections_s)
-            last_start = start
             due = deadline
             deadline += period
             if end > deadline:
                 loop.counters.missed_deadlines += 1
-                misses.missed(loop.counters.ticks, max(0.0, start - due), end - start, loop.tick_sections_s)
+                on_cpu, waited = sched.read()
+                misses.missed(loop.counters.ticks, max(0.0, start - due), end - start, loop.tick_sections_s,
+                              run_queue_s=waited - last_sched[1], on_cpu_s=on_cpu - last_sched[0],
+                              window_s=end - last_start)
                 if end > deadline + period:
                     deadline = end  # re-anchor: no burst of catch-up ticks
+            last_start, last_sched = start, at_start
             # (after a re-anchor the deadline is now: no sleep, no spin, but frames still go
             # out and an overdue info query is answered, however overloaded the loop is)
             self._wait_until(deadline, clock)
+        self._loop_sched = None  # the thread's totals stop with the loop
+        sched.close()
         if self._camera_thread is not None:
             self._camera_thread.join(timeout=2.0)
         self._stop_camera_node()

@@ -29,6 +29,16 @@ def test_info_reply(rt_daemon) -> None:
     keys = {row["key"] for row in info["keys"]}
     assert keys == {row["key"] for row in m.keys("hil_rt").table()}
     assert info["counters"]["ticks"] > 0
+    # The kernel's account of the loop thread: it spins to each deadline, so it is on a CPU for
+    # most of its life; the totals grow between two replies.
+    lt = info["loop_thread"]
+    if sys.platform.startswith("linux") and lt["on_cpu_s"] is not None:
+        assert lt["on_cpu_s"] > 0 and lt["run_queue_wait_s"] >= 0 and lt["timeslices"] > 0
+        with rt_daemon.client() as c:
+            time.sleep(0.3)
+            later = c.info()["loop_thread"]
+        assert later["tid"] == lt["tid"] and later["on_cpu_s"] > lt["on_cpu_s"]
+        assert later["run_queue_wait_s"] >= lt["run_queue_wait_s"]
 
 
 def test_state_stream_carries_every_tick(rt_daemon) -> None:

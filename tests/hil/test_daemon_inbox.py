@@ -248,6 +248,12 @@ def test_an_overloaded_loop_still_answers_info(tcp_port) -> None:
         assert info["counters"]["missed_deadlines"] > 0
         assert info["loop"]["work_p50_us"] > 4000.0
         assert info["missed_ticks"]["logged"] > 0 and "read" in info["missed_ticks"]["largest_excess"]
+        if info["missed_ticks"]["scheduler_reported"]:  # Linux: the kernel's account of each window
+            for e in info["missed_ticks"]["last"]:
+                # the window (the previous tick's start to this one's end) holds at least one
+                # 5 ms sleep in read(): off the CPU, not waiting on the run queue
+                assert e["window_us"] >= 4500.0 and e["on_cpu_us"] < e["window_us"] - 4000.0
+                assert 0.0 <= e["run_queue_wait_us"] < e["window_us"]
     finally:
         d.request_stop()
         t.join(timeout=10.0)
