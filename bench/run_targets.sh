@@ -20,6 +20,7 @@ run() {  # name, then the command
   done
 }
 echo "host: $(nproc) CPUs, load $(cut -d' ' -f1-3 /proc/loadavg), $(date -u)" | tee "$OUT/host.log"
+run host_stalls    "$PY" bench/bench_host_stalls.py --duration-s 10
 run floor_timer    "$PY" bench/bench_timer_floor.py --duration-s 10
 run floor_pingpong "$PY" bench/bench_zenoh_pingpong.py
 run loop_sleep     "$PY" bench/bench_loop.py --duration-s 20
