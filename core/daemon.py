@@ -391,11 +391,12 @@ class Daemon:
         self.loop: ControlLoop | None = None
         self.stats = LoopStats(cfg.stats_window)
         self.cmd_latency = LoopStats(4096)
+        """Command latency, client stamp -> the daemon takes the command (realtime: from Zenoh's
+        FIFO, as it arrives while the loop spins or at its next tick; lockstep: Zenoh's
+        callback), same-host clients only."""
         self.state_cmd_latency = LoopStats(4096)
         self.misses = MissLog()
         self._loop_sched: ThreadSchedClock | None = None
-        """Command latency, client stamp -> the daemon takes the command (realtime: at the start of
-        the next tick; lockstep: Zenoh's callback), same-host clients only."""
         self._pipeline_cfg = pipeline_cfg
         self._sim_cfg = sim_cfg
         self._world_lock = threading.RLock()

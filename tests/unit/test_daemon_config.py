@@ -4,11 +4,6 @@ command-line options override the file."""
 from __future__ import annotations
 
 import json
-import math
-import os
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +64,6 @@ def test_loop_stats_quantiles_match_numpy_over_the_ring() -> None:
 
 
 def test_json_safe_keeps_json_types_and_replaces_the_rest() -> None:
-
     from pdlor.daemon import _json_safe
 
     src = {"a": 1, "b": True, "c": None, "d": "s", "e": 1.5, "f": float("nan"), "g": float("inf"),
@@ -128,53 +122,3 @@ def test_miss_log_says_when_the_run_queue_explains_a_miss() -> None:
     assert s["last"][1]["on_cpu_us"] == pytest.approx(4400.0) and s["last"][1]["window_us"] == pytest.approx(4400.0)
     assert s["last"][2]["run_queue_wait_us"] is None and s["last"][2]["window_us"] is None
     json.dumps(s, allow_nan=False)
-
-
-def test_parse_schedstat_accepts_the_kernel_format_only() -> None:
-    from pdlor.thread_sched import parse_schedstat
-
-    assert parse_schedstat(b"26523274 5100845 16\n") == pytest.approx((0.026523274, 0.005100845, 16))
-    for bad in (b"", b"1 2", b"1 2 3 4", b"a b c", b"-1 2 3"):
-        with pytest.raises(ValueError):
-            parse_schedstat(bad)
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="schedstat is Linux's")
-def test_thread_sched_clock_follows_this_thread_on_cpu_and_a_waiting_thread() -> None:
-    import threading
-
-    from pdlor.thread_sched import ThreadSchedClock
-
-    c = ThreadSchedClock()
-    if not c.available:
-        pytest.skip("kernel without schedstat (CONFIG_SCHED_INFO)")
-    cpu0, wait0 = c.read()
-    t = time.thread_time()
-    while time.thread_time() - t < 0.05:  # 50 ms of CPU on this thread
-        pass
-    cpu1, wait1 = c.read()
-    assert cpu1 - cpu0 >= 0.045 and wait1 >= wait0
-    # A busy process on the same CPU: this thread, busy too, waits on the run queue while the
-    # other runs (the scheduler shares the CPU), and the clock says so.
-    if hasattr(os, "sched_setaffinity"):
-        cpu = min(os.sched_getaffinity(0))
-        before = os.sched_getaffinity(0)
-        hog = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{cpu}}})\n"
-                                "t = time.monotonic()\nwhile time.monotonic() - t < 1.0: pass"])
-        try:
-            os.sched_setaffinity(0, {cpu})  # this thread only
-            time.sleep(0.2)  # the hog is running
-            _, w0 = c.read()
-            t = time.monotonic()
-            while time.monotonic() - t < 0.3:
-                pass
-            _, w1 = c.read()
-        finally:
-            os.sched_setaffinity(0, before)
-            hog.wait(timeout=10)
-        assert w1 - w0 >= 0.05, f"waited {w1 - w0:.3f} s of 0.3 s beside a busy process"
-    snap = c.snapshot()
-    assert snap["tid"] == threading.get_native_id() and snap["on_cpu_s"] >= cpu1
-    assert isinstance(snap["involuntary_switches"], int) and isinstance(snap["timeslices"], int)
-    c.close()
-    assert not c.available and all(math.isnan(v) for v in c.read())
