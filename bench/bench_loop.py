@@ -37,6 +37,8 @@ def main() -> None:
     p.add_argument("--spin-s", type=float, default=0.0002, help="daemon [daemon] spin_s: busy-wait before each deadline")
     p.add_argument("--info-hz", type=float, default=0.0,
                    help="a second client queries info at this rate (a monitoring tool); 0: no second client")
+    p.add_argument("--cpu-wake-latency-us", type=int, default=None,
+                   help="daemon cpu_wake_latency_us (default: the daemon's, 0: idle CPUs poll; -1: leave alone)")
     a = p.parse_args()
     n = int(a.duration_s * a.rate_hz * 1.2) + 1000
     cfg = f"[daemon]\nstats_window = {n}\nspin_s = {a.spin_s}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
@@ -44,6 +46,8 @@ def main() -> None:
             "--rt-priority", str(a.rt_priority)]
     if not a.camera:
         args.append("--no-camera")
+    if a.cpu_wake_latency_us is not None:
+        args += ["--cpu-wake-latency-us", str(a.cpu_wake_latency_us)]
     with Daemon(*args, config_text=cfg) as d, RobotClient.connect(d.robot_id, [d.endpoint]) as c:
         c.wait_state()
         if a.mode == "admittance":
@@ -88,6 +92,9 @@ def main() -> None:
     print(f"pdlor daemon control loop, {a.rate_hz:g} Hz, sim hardware, {a.mode} controller "
           f"(client commands at 50 Hz), camera {'on (node process)' if a.camera else 'off'}, {a.duration_s:g} s"
           + (f", a second client answered {n_info} info queries" if a.info_hz > 0 else ""))
+    w = info.get("cpu_wake_latency") or {}
+    print("  " + (f"idle CPUs held at {w['requested_us']} us wake latency (PM QoS)" if w.get("held")
+                  else f"CPU idle as the system has it ({w.get('error') or 'not requested'})"))
     print(f"  ticks {ticks} ({ticks / a.duration_s:.1f}/s), samples in stats {L['samples']}")
     print(f"  period p50 {L['period_p50_us']:.0f} us  p99 {L['period_p99_us']:.0f} us  max {L['period_max_us']:.0f} us")
     print(f"  work   p50 {L['work_p50_us']:.0f} us  p99 {L['work_p99_us']:.0f} us  (budget {1e6 / a.rate_hz:.0f} us)")

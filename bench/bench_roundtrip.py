@@ -52,9 +52,12 @@ def main() -> None:
     p.add_argument("--client-wait", choices=["block", "spin"], default="block",
                    help="how the client waits for the next state: RobotClient.next_state on a condition "
                         "(block) or busy-waiting (spin)")
+    p.add_argument("--cpu-wake-latency-us", type=int, default=None,
+                   help="daemon cpu_wake_latency_us (default: the daemon's, 0: idle CPUs poll; -1: leave alone)")
     a = p.parse_args()
     n = min(a.n, 4096)  # the daemon's latency windows hold 4096 samples
-    with Daemon("--hardware", a.hardware, "--clock", "realtime", "--no-camera",
+    wake = [] if a.cpu_wake_latency_us is None else ["--cpu-wake-latency-us", str(a.cpu_wake_latency_us)]
+    with Daemon("--hardware", a.hardware, "--clock", "realtime", "--no-camera", *wake,
                 config_text=f"[daemon]\nspin_s = {a.spin_s}\n") as d, \
             RobotClient.connect(d.robot_id, [d.endpoint]) as c:
         st = c.wait_state()
@@ -68,6 +71,9 @@ def main() -> None:
         for _ in range(n):
             c.command(m.ServoJoint(q), stamp_s=c.next_state(busy_wait=busy).stamp_s)
         info = c.info()
+        w = info.get("cpu_wake_latency") or {}
+        wake_txt = (f"idle CPUs held at {w['requested_us']} us wake latency" if w.get("held")
+                    else f"CPU idle as the system has it ({w.get('error') or 'not requested'})")
         one_way, s2c = info["command_latency"], info["state_to_command_latency"]
         # state -> command -> ack (applied at the next tick)
         rtt: list[float] = []
@@ -82,7 +88,7 @@ def main() -> None:
             c.info()
             q_rtt.append(time.perf_counter() - t)
     print(f"pdlor daemon ({a.hardware}, realtime 500 Hz, spin_s {a.spin_s:g}) <-> client over Zenoh on 127.0.0.1 "
-          f"(client waits for states: {a.client_wait})")
+          f"(client waits for states: {a.client_wait}; {wake_txt})")
     print(f"  command one-way (client put -> taken by the loop):      {stat(one_way)}")
     print(f"  state -> command (state published -> command taken):    {stat(s2c)}")
     print(f"  state -> command -> ack (includes the wait for the tick): {pct(rtt)}")

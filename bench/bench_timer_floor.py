@@ -7,7 +7,9 @@ daemon's ``bench_loop.py`` figures (host preemption, timer slack, a halted CPU w
     .venv/bin/python bench/bench_timer_floor.py --work-us 0 500 1000 --spin-s 0.0002 0.002
 
 Prints, per (work, spin) setting: period p50/p99/max and missed deadlines per minute (a tick
-that ended after the next deadline, as the daemon counts them).
+that ended after the next deadline, as the daemon counts them). Like the daemon by default, it
+holds a PM QoS request that idle CPUs wake within ``--cpu-wake-latency-us`` (0: they poll;
+-1: the system's setting; see pdlor.thread_sched).
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import os
 import time
 
 import numpy as np
+
+from pdlor.thread_sched import CpuWakeLatency
 
 
 def run(work_s: float, spin_s: float, duration_s: float, period_s: float) -> tuple[np.ndarray, int]:
@@ -55,9 +59,14 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=500.0)
     ap.add_argument("--work-us", type=float, nargs="+", default=[0.0, 500.0, 1000.0])
     ap.add_argument("--spin-s", type=float, nargs="+", default=[0.0002, 0.002])
+    ap.add_argument("--cpu-wake-latency-us", type=int, default=0,
+                    help="hold this PM QoS wake latency while running (default 0, as the daemon; -1: leave alone)")
     a = ap.parse_args()
     period = 1.0 / a.rate_hz
-    print(f"Python {a.rate_hz:g} Hz pacing floor, {a.duration_s:g} s per setting, {os.cpu_count()} CPUs")
+    wake = CpuWakeLatency(a.cpu_wake_latency_us) if a.cpu_wake_latency_us >= 0 else None
+    idle = ("CPU idle as the system has it" + (f" ({wake.error})" if wake is not None else "")
+            if wake is None or not wake.held else f"idle CPUs held at {wake.requested_us} us wake latency")
+    print(f"Python {a.rate_hz:g} Hz pacing floor, {a.duration_s:g} s per setting, {os.cpu_count()} CPUs, {idle}")
     for spin in a.spin_s:
         for w in a.work_us:
             p, missed = run(w * 1e-6, spin, a.duration_s, period)

@@ -7,7 +7,10 @@ path), the measurement the issues quote as 74 us p50 / 133 us p99 "on this kind 
 Run it next to bench_roundtrip.py / bench_ati_can.py: a host whose bare ping-pong is several
 times the reference makes their targets unreachable whatever pdlor does. Prints p50/p99 of the
 round trip with a blocking wait (queue, as pdlor's clients and the CAN driver wait) and with a
-spinning wait (the waiter's CPU never halts).
+spinning wait (the waiter's CPU never halts), each with the CPUs' idle as the system has it and
+again while this process holds a PM QoS request of 0 us (idle CPUs poll: the daemon's default
+``cpu_wake_latency_us``, see pdlor.thread_sched; skipped without write access to
+/dev/cpu_dma_latency).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import time
 import numpy as np
 import zenoh
 
+from pdlor.thread_sched import CpuWakeLatency
 from pdlor.transport import zenoh_config
 
 RT = dict(express=True, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME)
@@ -64,28 +68,44 @@ def main() -> None:
                 except queue.Empty:
                     assert time.monotonic() < deadline, "no pong"
             print(f"bare Zenoh ping-pong, 2 Python processes, 96 B, {a.n} round trips, {os.cpu_count()} CPUs")
-            for mode in ("blocking wait", "spinning wait"):
-                ts = np.empty(a.n)
-                for i in range(a.n + 200):
-                    t = time.perf_counter()
-                    pub.put(payload)
-                    if mode == "blocking wait":
-                        q.get(timeout=1.0)
-                    else:
-                        while True:
-                            try:
-                                q.get_nowait()
-                                break
-                            except queue.Empty:
-                                os.sched_yield()
-                    if i >= 200:
-                        ts[i - 200] = time.perf_counter() - t
-                us = ts * 1e6
-                print(f"  {mode:14s} p50 {np.percentile(us, 50):6.0f} us  p99 {np.percentile(us, 99):6.0f} us  "
-                      f"max {us.max():7.0f} us")
+            for idle in ("system idle", "idle CPUs poll"):
+                wake = None
+                if idle == "idle CPUs poll":
+                    wake = CpuWakeLatency(0)
+                    if not wake.held:
+                        print(f"  ({idle}: skipped, {wake.error})")
+                        continue
+                try:
+                    run_modes(pub, q, payload, a.n, idle)
+                finally:
+                    if wake is not None:
+                        wake.close()
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def run_modes(pub: zenoh.Publisher, q: queue.SimpleQueue[bytes], payload: bytes, n: int, idle: str) -> None:
+    """Blocking, then spinning wait: ``n`` round trips each after 200 of warm-up."""
+    for mode in ("blocking wait", "spinning wait"):
+        ts = np.empty(n)
+        for i in range(n + 200):
+            t = time.perf_counter()
+            pub.put(payload)
+            if mode == "blocking wait":
+                q.get(timeout=1.0)
+            else:
+                while True:
+                    try:
+                        q.get_nowait()
+                        break
+                    except queue.Empty:
+                        os.sched_yield()
+            if i >= 200:
+                ts[i - 200] = time.perf_counter() - t
+        us = ts * 1e6
+        print(f"  {idle:14s}  {mode:14s} p50 {np.percentile(us, 50):6.0f} us  "
+              f"p99 {np.percentile(us, 99):6.0f} us  max {us.max():7.0f} us")
 
 
 if __name__ == "__main__":

@@ -5,19 +5,24 @@
 #
 #   bash bench/run_targets.sh [RUNS] [OUT_DIR]       # ~20 min with RUNS=3 on 2 cores
 #   ONLY="loop_spin roundtrip" bash bench/run_targets.sh 3   # a subset, by the names below
+#   INTERLEAVE=1 ONLY="roundtrip roundtrip_nowake" bash bench/run_targets.sh 3
+#                    # run 1 of each, then run 2 of each, ...: A/B pairs see the same hour
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-3}
 OUT=${2:-bench_logs/$(date -u +%Y%m%dT%H%M%SZ)}
 PY=${PY:-.venv/bin/python}
 mkdir -p "$OUT"
-run() {  # name, then the command
+NAMES=(); CMDS=()
+run() {  # name, then the command: queued, executed at the end
   local name=$1; shift
   if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $name "* ]]; then return; fi
-  for i in $(seq 1 "$RUNS"); do
-    echo "== $name run $i: $*" | tee -a "$OUT/$name.log"
-    "$@" 2>&1 | grep -v -e "^pybullet build" -e "nanobind" -e "^ - " | tee -a "$OUT/$name.log"
-  done
+  NAMES+=("$name"); CMDS+=("$*")
+}
+once() {  # index, run number
+  local name=${NAMES[$1]} cmd=${CMDS[$1]}
+  echo "== $name run $2: $cmd" | tee -a "$OUT/$name.log"
+  $cmd 2>&1 | grep -v -e "^pybullet build" -e "nanobind" -e "^ - " | tee -a "$OUT/$name.log"
 }
 echo "host: $(nproc) CPUs, load $(cut -d' ' -f1-3 /proc/loadavg), $(date -u)" | tee "$OUT/host.log"
 run host_stalls    "$PY" bench/bench_host_stalls.py --duration-s 10
@@ -35,4 +40,15 @@ run tick_gap       "$PY" bench/bench_tick_gap.py
 run lockstep       "$PY" bench/bench_lockstep.py
 run ati_can        "$PY" bench/bench_ati_can.py --polls 5000 --paced-s 5
 run rtde           "$PY" bench/bench_rtde.py
+# The same with the CPUs' idle as the system has it (no PM QoS request): what
+# cpu_wake_latency_us = 0 (the default) changes
+run loop_spin_nowake  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --cpu-wake-latency-us -1
+run loop_sleep_nowake "$PY" bench/bench_loop.py --duration-s 20 --cpu-wake-latency-us -1
+run roundtrip_nowake  "$PY" bench/bench_roundtrip.py --cpu-wake-latency-us -1
+run roundtrip_spin_nowake "$PY" bench/bench_roundtrip.py --client-wait spin --cpu-wake-latency-us -1
+if [ -n "${INTERLEAVE:-}" ]; then
+  for i in $(seq 1 "$RUNS"); do for k in "${!NAMES[@]}"; do once "$k" "$i"; done; done
+else
+  for k in "${!NAMES[@]}"; do for i in $(seq 1 "$RUNS"); do once "$k" "$i"; done; done
+fi
 echo "logs in $OUT"

@@ -51,7 +51,7 @@ from pdlor.config import from_mapping
 from pdlor.control.pipeline import PipelineConfig
 from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, ProtocolError
 from pdlor.robot_loop import TICK_SECTIONS, ControlLoop, Hardware, LoopConfig, build_hardware
-from pdlor.thread_sched import ThreadSchedClock
+from pdlor.thread_sched import CpuWakeLatency, ThreadSchedClock
 from pdlor.transport import DEFAULT_ENDPOINT, open_session
 
 _yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: None)
@@ -96,6 +96,12 @@ class DaemonConfig:
     """Realtime: run the control loop thread under SCHED_FIFO at this priority (1-99; Linux,
     needs CAP_SYS_NICE or root). 0 = normal scheduling. On a loaded machine this is what keeps
     the 500 Hz period; a failure to set it is logged and the loop runs normally."""
+    cpu_wake_latency_us: int = 0
+    """Realtime: while the loop runs, ask the kernel (PM QoS, ``/dev/cpu_dma_latency``) to wake
+    every CPU from idle within this many microseconds. 0: idle CPUs poll instead of halting,
+    so Zenoh's receivers and local clients run the moment they are woken (the idle CPUs stay
+    busy). -1: leave the system's setting alone. Needs root or write access to the device; a
+    refusal is logged and the loop runs without it (info ``cpu_wake_latency``)."""
     shared_memory: bool = True
     """Zenoh shared memory between local processes (camera frames)."""
     safety_status_rate_hz: float = 10.0
@@ -119,6 +125,8 @@ class DaemonConfig:
             raise ConfigError("spin_s must be in [0, 0.01]")
         if not 0 <= self.rt_priority <= 99:
             raise ConfigError("rt_priority must be in [0, 99] (0: normal scheduling)")
+        if type(self.cpu_wake_latency_us) is not int or not -1 <= self.cpu_wake_latency_us <= 1_000_000:
+            raise ConfigError("cpu_wake_latency_us must be an integer in [-1, 1000000] (-1: leave it alone)")
         if not self.listen and not self.connect:
             raise ConfigError("give at least one listen or connect endpoint")
         if self.clock == "lockstep" and self.hardware in ("real", "hil"):
@@ -397,6 +405,7 @@ class Daemon:
         self.state_cmd_latency = LoopStats(4096)
         self.misses = MissLog()
         self._loop_sched: ThreadSchedClock | None = None
+        self._cpu_wake: CpuWakeLatency | None = None
         self._pipeline_cfg = pipeline_cfg
         self._sim_cfg = sim_cfg
         self._world_lock = threading.RLock()
@@ -636,6 +645,9 @@ class Daemon:
         out["missed_ticks"] = self.misses.summary()
         sched = self._loop_sched
         out["loop_thread"] = sched.snapshot() if sched is not None else None
+        wake = self._cpu_wake
+        out["cpu_wake_latency"] = (wake.status() if wake is not None else
+                                   {"requested_us": c.cpu_wake_latency_us, "held": False, "error": None})
         taken = ("taken from Zenoh's FIFO by the loop: as it arrives while the loop spins "
                  "(spin_s), else when the loop wakes or starts its next tick")
         out["command_latency"] = _latency(self.cmd_latency, f"client stamp (CLOCK_MONOTONIC, same host) -> {taken}")
@@ -783,6 +795,12 @@ class Daemon:
                                       os.sched_param(self.cfg.rt_priority))
             except (OSError, AttributeError) as e:
                 log.warning("cannot run the loop under SCHED_FIFO %d: %s", self.cfg.rt_priority, e)
+        wake = None
+        if self.cfg.cpu_wake_latency_us >= 0:
+            wake = self._cpu_wake = CpuWakeLatency(self.cfg.cpu_wake_latency_us)
+            if not wake.held:
+                log.warning("CPU wake latency %d us not requested (idle CPUs may halt and wake late): %s",
+                            wake.requested_us, wake.error)
         # The kernel's account of this thread (on CPU, waiting on the run queue), read at each
         # tick's start: a missed tick says whether this kernel's scheduler took the CPU away.
         sched = self._loop_sched = ThreadSchedClock()
@@ -814,6 +832,8 @@ class Daemon:
             self._wait_until(deadline, clock)
         self._loop_sched = None  # the thread's totals stop with the loop
         sched.close()
+        if wake is not None:
+            wake.close()
         if self._camera_thread is not None:
             self._camera_thread.join(timeout=2.0)
         self._stop_camera_node()
@@ -1003,6 +1023,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, help="control rate (default 500)")
     p.add_argument("--rt-priority", type=int, metavar="N",
                    help="realtime: SCHED_FIFO priority 1-99 for the control loop thread (default 0: off)")
+    p.add_argument("--cpu-wake-latency-us", type=int, metavar="US",
+                   help="realtime: hold every CPU's wake-up latency at US microseconds while running "
+                        "(PM QoS; 0 = idle CPUs poll; -1 = leave alone; default 0)")
     p.add_argument("--clock", choices=["realtime", "lockstep"], help="clock mode (default realtime)")
     p.add_argument("--hardware", choices=["sim", "fake", "real", "hil"], help="devices (default sim)")
     p.add_argument("--no-camera", action="store_true", help="do not render/publish camera frames")
@@ -1078,6 +1101,8 @@ def config_from_args(args: argparse.Namespace) -> DaemonFile:
         over["rate_hz"] = args.rate_hz
     if args.rt_priority is not None:
         over["rt_priority"] = args.rt_priority
+    if args.cpu_wake_latency_us is not None:
+        over["cpu_wake_latency_us"] = args.cpu_wake_latency_us
     if args.clock is not None:
         over["clock"] = args.clock
     if args.hardware is not None:

@@ -1,4 +1,5 @@
-"""Where a thread's time went, as the kernel's scheduler accounts it (Linux ``schedstat``).
+"""The realtime loop's thread and its CPUs, as the kernel sees them (Linux): where the thread's
+time went (``schedstat``), and how fast an idle CPU wakes (PM QoS ``/dev/cpu_dma_latency``).
 
 ``/proc/self/task/<tid>/schedstat`` holds three numbers for one thread: nanoseconds on a
 CPU, nanoseconds waiting on a run queue (runnable, but the scheduler ran another task), and
@@ -12,15 +13,24 @@ counts that as running), or firmware (SMIs) took it.
 
 Elsewhere (not Linux, or ``/proc`` unreadable) :attr:`ThreadSchedClock.available` is False
 and every reading is NaN.
+
+:class:`CpuWakeLatency` asks the kernel to keep every CPU's wake-up latency within a bound
+while it is held (the PM QoS interface that ``cyclictest`` uses). At 0 an idle CPU polls
+instead of halting, so a thread woken on it (a Zenoh receiver, a client waiting for a state)
+runs at once; a virtual machine's halted vCPU wakes only when the hypervisor resumes it (the
+figures are in the README's Benchmarks). The price is that idle CPUs keep spinning.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import struct
 import threading
 
-__all__ = ["ThreadSchedClock", "parse_schedstat"]
+__all__ = ["CpuWakeLatency", "ThreadSchedClock", "parse_schedstat"]
+
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
 
 def parse_schedstat(text: bytes | str) -> tuple[float, float, int]:
@@ -90,6 +100,46 @@ class ThreadSchedClock:
         except (OSError, ValueError):
             pass
         return out
+
+    def close(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+
+
+class CpuWakeLatency:
+    """Hold a PM QoS request: every CPU wakes from idle within ``us`` microseconds while this
+    object is open (0: idle CPUs poll). Needs write access to ``/dev/cpu_dma_latency``
+    (root, or a udev rule); without it :attr:`held` is False and :attr:`error` says why.
+    The kernel drops the request when the file is closed: :meth:`close`, or the process's
+    exit, whichever comes first."""
+
+    def __init__(self, us: int, path: str = CPU_DMA_LATENCY) -> None:
+        if not isinstance(us, int) or isinstance(us, bool) or not 0 <= us <= 2_000_000_000:
+            raise ValueError(f"cpu wake latency must be an int in [0, 2e9] us, got {us!r}")
+        self.requested_us = us
+        self.path = path
+        self.error = ""
+        self._fd: int | None = None
+        try:
+            fd = os.open(path, os.O_WRONLY)
+        except OSError as e:
+            self.error = f"cannot open {path}: {e.strerror or e}"
+            return
+        try:
+            os.write(fd, struct.pack("=i", us))  # the kernel reads a native s32
+        except OSError as e:
+            os.close(fd)
+            self.error = f"cannot write {path}: {e.strerror or e}"
+            return
+        self._fd = fd
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def status(self) -> dict[str, object]:
+        return {"requested_us": self.requested_us, "held": self.held, "error": self.error or None}
 
     def close(self) -> None:
         fd, self._fd = self._fd, None

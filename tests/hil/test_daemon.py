@@ -4,7 +4,9 @@ watchdog when a streaming client is SIGKILLed, clean SIGTERM/SIGINT, no daemon."
 
 from __future__ import annotations
 
+import os
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -39,6 +41,16 @@ def test_info_reply(rt_daemon) -> None:
             later = c.info()["loop_thread"]
         assert later["tid"] == lt["tid"] and later["on_cpu_s"] > lt["on_cpu_s"]
         assert later["run_queue_wait_s"] >= lt["run_queue_wait_s"]
+    # The PM QoS request (default 0 us): held while the loop runs where the device is writable,
+    # and the kernel's target says so; refused with a reason elsewhere.
+    wake = info["cpu_wake_latency"]
+    assert wake["requested_us"] == 0
+    if os.access("/dev/cpu_dma_latency", os.W_OK):
+        assert wake["held"] is True and wake["error"] is None
+        with open("/dev/cpu_dma_latency", "rb") as fh:
+            assert struct.unpack("=i", fh.read(4))[0] == 0
+    else:
+        assert wake["held"] is False and wake["error"]
 
 
 def test_state_stream_carries_every_tick(rt_daemon) -> None:

@@ -28,6 +28,8 @@ def test_example_config_loads() -> None:
     ("[pipeline.safety]\nforce_limit = 5\n", "force_limit"),
     ("[daemon]\nclock = 'fast'\n", "fast"),
     ("[daemon]\nrobot_id = 'a/b'\n", "robot id"),
+    ("[daemon]\ncpu_wake_latency_us = -2\n", "cpu_wake_latency_us"),
+    ("[daemon]\ncpu_wake_latency_us = 1.5\n", "cpu_wake_latency_us"),
 ])
 def test_bad_config_is_rejected(tmp_path: Path, text: str, match: str) -> None:
     p = tmp_path / "d.toml"
@@ -38,9 +40,9 @@ def test_bad_config_is_rejected(tmp_path: Path, text: str, match: str) -> None:
 
 def test_command_line_overrides_the_file() -> None:
     args = build_parser().parse_args(["--config", str(EXAMPLE), "--clock", "lockstep", "--robot-id", "left",
-                                      "--listen", "tcp/127.0.0.1:7500", "--no-camera"])
+                                      "--listen", "tcp/127.0.0.1:7500", "--no-camera", "--cpu-wake-latency-us", "-1"])
     f = config_from_args(args)
-    assert f.daemon.clock == "lockstep" and f.daemon.robot_id == "left"
+    assert f.daemon.clock == "lockstep" and f.daemon.robot_id == "left" and f.daemon.cpu_wake_latency_us == -1
     assert f.daemon.listen == ("tcp/127.0.0.1:7500",) and f.daemon.camera is False
     assert DaemonConfig().listen == ("tcp/127.0.0.1:7447",)
 

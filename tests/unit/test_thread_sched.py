@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 import subprocess
 import sys
 import threading
@@ -57,3 +58,46 @@ def test_thread_sched_clock_follows_this_thread_on_cpu_and_a_waiting_thread() ->
     assert isinstance(snap["involuntary_switches"], int) and isinstance(snap["timeslices"], int)
     c.close()
     assert not c.available and all(math.isnan(v) for v in c.read())
+
+
+def test_cpu_wake_latency_is_validated_and_a_refusal_says_why(tmp_path) -> None:
+    from pdlor.thread_sched import CpuWakeLatency
+
+    for bad in (-1, 1.5, True, "0", 3_000_000_000):
+        with pytest.raises(ValueError):
+            CpuWakeLatency(bad)  # type: ignore[arg-type]
+    w = CpuWakeLatency(0, path=str(tmp_path / "missing"))
+    assert not w.held and "cannot open" in w.error
+    assert w.status() == {"requested_us": 0, "held": False, "error": w.error}
+    w.close()  # closing what was never held is fine
+
+
+def test_cpu_wake_latency_writes_the_request_and_holds_it_while_open(tmp_path) -> None:
+    """Against a plain file standing in for the device: the request is the native s32 the
+    kernel reads, and the file stays open until close()."""
+    from pdlor.thread_sched import CpuWakeLatency
+
+    f = tmp_path / "cpu_dma_latency"
+    f.write_bytes(b"")
+    w = CpuWakeLatency(25, path=str(f))
+    assert w.held and w.error == "" and w.status()["held"] is True
+    assert struct.unpack("=i", f.read_bytes()) == (25,)
+    w.close()
+    assert not w.held
+
+
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="needs write access to PM QoS (root)")
+def test_cpu_wake_latency_sets_the_kernels_pm_qos_target() -> None:
+    """Reading /dev/cpu_dma_latency gives the kernel's current target (the least of all held
+    requests): ours while held."""
+    from pdlor.thread_sched import CpuWakeLatency
+
+    def target() -> int:
+        with open("/dev/cpu_dma_latency", "rb") as fh:
+            return struct.unpack("=i", fh.read(4))[0]
+
+    w = CpuWakeLatency(0)
+    try:
+        assert w.held and target() == 0
+    finally:
+        w.close()
