@@ -43,3 +43,11 @@ class Daemon:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             self.proc.wait(timeout=15)
+
+
+def wake_text(info: dict) -> str:
+    """The daemon's CPU wake-latency request, from its info reply, in words."""
+    w = info.get("cpu_wake_latency") or {}
+    if w.get("held"):
+        return f"idle CPUs held at {w['requested_us']} us wake latency (PM QoS)"
+    return f"CPU idle as the system has it ({w.get('error') or 'not requested'})"

@@ -56,8 +56,10 @@ def main() -> None:
     a = ap.parse_args()
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
     print(f"CPU stalls seen by a spinning thread, {a.duration_s:g} s per CPU, gaps >= {a.min_gap_us:g} us")
-    if not ThreadSchedClock().available:
+    probe = ThreadSchedClock()
+    if not probe.available:
         print("  (no schedstat on this kernel: stalls are not split into guest scheduler / below the kernel)")
+    probe.close()
     minutes = a.duration_s / 60.0
     before = os.sched_getaffinity(0) if cpus[0] is not None else None
     try:

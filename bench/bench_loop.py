@@ -21,7 +21,7 @@ import threading
 import time
 
 import numpy as np
-from _daemon import Daemon
+from _daemon import Daemon, wake_text
 
 from pdlor.client import RobotClient
 
@@ -92,9 +92,7 @@ def main() -> None:
     print(f"pdlor daemon control loop, {a.rate_hz:g} Hz, sim hardware, {a.mode} controller "
           f"(client commands at 50 Hz), camera {'on (node process)' if a.camera else 'off'}, {a.duration_s:g} s"
           + (f", a second client answered {n_info} info queries" if a.info_hz > 0 else ""))
-    w = info.get("cpu_wake_latency") or {}
-    print("  " + (f"idle CPUs held at {w['requested_us']} us wake latency (PM QoS)" if w.get("held")
-                  else f"CPU idle as the system has it ({w.get('error') or 'not requested'})"))
+    print(f"  {wake_text(info)}")
     print(f"  ticks {ticks} ({ticks / a.duration_s:.1f}/s), samples in stats {L['samples']}")
     print(f"  period p50 {L['period_p50_us']:.0f} us  p99 {L['period_p99_us']:.0f} us  max {L['period_max_us']:.0f} us")
     print(f"  work   p50 {L['work_p50_us']:.0f} us  p99 {L['work_p99_us']:.0f} us  (budget {1e6 / a.rate_hz:.0f} us)")

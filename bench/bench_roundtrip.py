@@ -29,7 +29,7 @@ import argparse
 import time
 
 import numpy as np
-from _daemon import Daemon
+from _daemon import Daemon, wake_text
 
 from pdlor import messages as m
 from pdlor.client import RobotClient
@@ -71,9 +71,7 @@ def main() -> None:
         for _ in range(n):
             c.command(m.ServoJoint(q), stamp_s=c.next_state(busy_wait=busy).stamp_s)
         info = c.info()
-        w = info.get("cpu_wake_latency") or {}
-        wake_txt = (f"idle CPUs held at {w['requested_us']} us wake latency" if w.get("held")
-                    else f"CPU idle as the system has it ({w.get('error') or 'not requested'})")
+        wake_txt = wake_text(info)
         one_way, s2c = info["command_latency"], info["state_to_command_latency"]
         # state -> command -> ack (applied at the next tick)
         rtt: list[float] = []
