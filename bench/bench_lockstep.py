@@ -4,7 +4,13 @@
   for each reply (state published once per step);
 * in process: the same control loop (ControlPipeline + SimWorld) without Zenoh, for reference.
 
-    .venv/bin/python bench/bench_lockstep.py [--seconds 4]
+Under each daemon line, where a request's time went (means over the phase): the ticks, the
+rest of the daemon's serving (decode, reply build), the reply hand-off, and what is left: the
+transport both ways and the client's and Zenoh's Python around it (from the daemon's info
+``lockstep``), and how many requests the daemon took while it busy-waited for them
+(``lockstep_spin_s``).
+
+    .venv/bin/python bench/bench_lockstep.py [--seconds 4] [--lockstep-spin-s 0] [--cpu-wake-latency-us -1]
 """
 
 from __future__ import annotations
@@ -19,28 +25,55 @@ from pdlor import messages as m
 from pdlor.client import RobotClient
 
 
+def split_text(before: dict, after: dict, wall_s: float) -> str:
+    """One request's time, mean over a phase: the daemon's share (info ``lockstep``, summed
+    since it started: the difference of two replies) and the rest, which is the transport both
+    ways and both processes' Python around it (the client's encode and decode, Zenoh's)."""
+    d = {k: after[k] - before[k] for k in ("requests", "ticks", "taken_spinning", "ticks_s", "serve_s", "reply_s")}
+    n = d["requests"]
+    if n <= 0:
+        return "no requests counted"
+    us = {k: d[k] / n * 1e6 for k in ("ticks_s", "serve_s", "reply_s")}
+    rest = wall_s / n * 1e6 - us["serve_s"] - us["reply_s"]
+    return (f"per request {wall_s / n * 1e6:7.0f} us: ticks {us['ticks_s']:.0f} "
+            f"({d['ticks_s'] / max(d['ticks'], 1) * 1e6:.0f} us each), rest of serving "
+            f"{us['serve_s'] - us['ticks_s']:.0f}, reply {us['reply_s']:.0f}, transport and client {rest:.0f}; "
+            f"{d['taken_spinning']} of {n} taken while the daemon busy-waited")
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per measurement")
     p.add_argument("--hardware", default="sim", choices=["sim", "fake"])
+    p.add_argument("--lockstep-spin-s", type=float, default=None,
+                   help="daemon lockstep_spin_s (default: the daemon's, 0.002; 0: it never busy-waits)")
+    p.add_argument("--cpu-wake-latency-us", type=int, default=None,
+                   help="daemon cpu_wake_latency_us (default: the daemon's, 0: idle CPUs poll; -1: leave alone)")
     a = p.parse_args()
     dt = 0.002
-    print(f"lockstep speed, {a.hardware} hardware, 500 Hz control, no rendering")
-    with Daemon("--hardware", a.hardware, "--clock", "lockstep", "--no-camera") as d, \
+    extra = [] if a.lockstep_spin_s is None else ["--lockstep-spin-s", str(a.lockstep_spin_s)]
+    if a.cpu_wake_latency_us is not None:
+        extra += ["--cpu-wake-latency-us", str(a.cpu_wake_latency_us)]
+    print(f"lockstep speed, {a.hardware} hardware, 500 Hz control, no rendering"
+          + (f" (daemon {' '.join(extra)})" if extra else ""))
+    with Daemon("--hardware", a.hardware, "--clock", "lockstep", "--no-camera", *extra) as d, \
             RobotClient.connect(d.robot_id, [d.endpoint]) as c:
         r = c.step(1)
         q0 = r.arm.q_rad.copy()
         for n in (1, 10, 50, 500):
             ticks = int(a.seconds / dt) if n > 1 else int(min(a.seconds, 1.0) / dt)
             c.step(1, m.MoveJoint(q0 + np.array([0.3, 0, 0, 0, 0, 0])))
+            before = c.info()["lockstep"]
             t = time.perf_counter()
             done = 0
             while done < ticks:
                 c.step(n)
                 done += n
             wall = time.perf_counter() - t
+            after = c.info()["lockstep"]
             print(f"  daemon, {n:3d} ticks/step: {done * dt / wall:6.2f} sim-s per wall-s "
                   f"({wall / done * 1e6:.0f} us per tick)")
+            print("    " + split_text(before, after, wall))
             c.step(1, m.MoveJoint(q0))
             c.step(500)
     from pdlor.robot_loop import ControlLoop, ListSink, LoopConfig, build_hardware

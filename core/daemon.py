@@ -16,7 +16,8 @@ Clock modes
   command keys in between are applied at the next tick. Camera frames are rendered when a step
   asks for one (``request``), every 1/``camera_rate_hz`` of simulated time (``cadence``) or
   never (``off``). The ticks of a step request keep the command watchdog fed: time only moves
-  when the client is alive.
+  when the client is alive. Step and reset queries wait in Zenoh's FIFOs; the main thread
+  serves them in turn and busy-waits ``lockstep_spin_s`` after each reply for the next one.
 
 Stopping: SIGINT or SIGTERM stops the loop, brakes the arm, shuts the devices down, withdraws
 the liveliness token, closes the session and exits 0.
@@ -32,7 +33,6 @@ import gc
 import logging
 import math
 import os
-import queue
 import signal
 import sys
 import threading
@@ -96,12 +96,18 @@ class DaemonConfig:
     """Realtime: run the control loop thread under SCHED_FIFO at this priority (1-99; Linux,
     needs CAP_SYS_NICE or root). 0 = normal scheduling. On a loaded machine this is what keeps
     the 500 Hz period; a failure to set it is logged and the loop runs normally."""
+    lockstep_spin_s: float = 0.002
+    """Lockstep: after each reply, busy-wait this long for the next step request (s) instead
+    of sleeping: a client that asks again within it (a policy that computes its action in
+    less) is served at once by a thread and caches still warm. Then the daemon polls with
+    sleeps that grow with the idle time (0.2 ms, at most 5 ms). 0: never busy-wait."""
     cpu_wake_latency_us: int = 0
-    """Realtime: while the loop runs, ask the kernel (PM QoS, ``/dev/cpu_dma_latency``) to wake
-    every CPU from idle within this many microseconds. 0: idle CPUs poll instead of halting,
-    so Zenoh's receivers and local clients run the moment they are woken (the idle CPUs stay
-    busy). -1: leave the system's setting alone. Needs root or write access to the device; a
-    refusal is logged and the loop runs without it (info ``cpu_wake_latency``)."""
+    """While the loop runs (realtime or lockstep), ask the kernel (PM QoS,
+    ``/dev/cpu_dma_latency``) to wake every CPU from idle within this many microseconds.
+    0: idle CPUs poll instead of halting, so Zenoh's receivers and local clients run the
+    moment they are woken (the idle CPUs stay busy). -1: leave the system's setting alone.
+    Needs root or write access to the device; a refusal is logged and the loop runs without it
+    (info ``cpu_wake_latency``)."""
     shared_memory: bool = True
     """Zenoh shared memory between local processes (camera frames)."""
     safety_status_rate_hz: float = 10.0
@@ -123,6 +129,8 @@ class DaemonConfig:
                 raise ConfigError(f"{name} must be > 0")
         if not 0.0 <= self.spin_s <= 0.01:
             raise ConfigError("spin_s must be in [0, 0.01]")
+        if not 0.0 <= self.lockstep_spin_s <= 1.0:
+            raise ConfigError("lockstep_spin_s must be in [0, 1]")
         if not 0 <= self.rt_priority <= 99:
             raise ConfigError("rt_priority must be in [0, 99] (0: normal scheduling)")
         if type(self.cpu_wake_latency_us) is not int or not -1 <= self.cpu_wake_latency_us <= 1_000_000:
@@ -182,6 +190,13 @@ INFO_MARGIN_S = 0.0002
 """Realtime: an info reply is built only when the loop has its recent cost + this left (s)."""
 INFO_PENDING_MAX = 16
 """Realtime: info queries taken from Zenoh's FIFO and not yet answered, at most."""
+
+STEP_QUEUE_SIZE = 64
+"""Lockstep: step and reset queries Zenoh holds for the main thread, per queryable."""
+IDLE_POLL_MIN_S = 0.0002
+IDLE_POLL_MAX_S = 0.005
+"""Lockstep, after ``lockstep_spin_s`` without a request: the sleep between polls, 5 % of the
+idle time so far within these bounds (s)."""
 
 PUBLISHED_STATES_KEPT = 256
 """Arm states whose publication time the sink remembers (0.5 s at 500 Hz): a command stamped
@@ -368,6 +383,55 @@ class MissLog:
         }
 
 
+class LockstepStats:
+    """Where a lockstep daemon's time goes, summed since it started: waiting for requests
+    (busy-waiting or sleeping), serving them (of which the ticks) and handing each reply to
+    Zenoh; and how many requests came while the daemon busy-waited (``lockstep_spin_s``). A
+    client that times its own requests subtracts the daemon's share from its wall time to get
+    the transport and its own Python (``bench/bench_lockstep.py`` does)."""
+
+    def __init__(self) -> None:
+        self.requests = 0
+        self.resets = 0
+        self.ticks = 0
+        self.taken_spinning = 0
+        self.waited_s = 0.0
+        self.ticks_s = 0.0
+        self.serve_s = 0.0
+        self.reply_s = 0.0
+
+    def served(self, is_reset: bool, n_ticks: int, waited_s: float, spinning: bool, ticks_s: float,
+               serve_s: float, reply_s: float) -> None:
+        """One request: ``waited_s`` idle before it was taken (``spinning``: while busy-waiting)."""
+        if is_reset:
+            self.resets += 1
+        else:
+            self.requests += 1
+        self.ticks += n_ticks
+        self.taken_spinning += bool(spinning)
+        self.waited_s += waited_s
+        self.ticks_s += ticks_s
+        self.serve_s += serve_s
+        self.reply_s += reply_s
+
+    def summary(self) -> dict[str, Any]:
+        n = self.requests + self.resets
+        per = (lambda x: round(x / n * 1e6, 1)) if n else (lambda x: None)
+        return {
+            "requests": self.requests, "resets": self.resets, "ticks": self.ticks,
+            "taken_spinning": self.taken_spinning,
+            "waited_s": self.waited_s, "ticks_s": self.ticks_s, "serve_s": self.serve_s, "reply_s": self.reply_s,
+            "per_request_us": {"waited": per(self.waited_s), "ticks": per(self.ticks_s),
+                               "serve_other": per(self.serve_s - self.ticks_s), "reply": per(self.reply_s)},
+            "tick_us": round(self.ticks_s / self.ticks * 1e6, 1) if self.ticks else None,
+            "note": "step and reset requests; waited: idle between the previous reply and taking the "
+                    "request from Zenoh's FIFO; taken_spinning: taken while busy-waiting (lockstep_spin_s); "
+                    "ticks: the control ticks (with lockstep_camera = cadence, their renders); "
+                    "serve_other: decoding, the request's command, a render on request, a reset, building "
+                    "the reply; reply: query.reply and its final",
+        }
+
+
 def _us_or_none(x_s: float) -> float | None:
     return round(x_s * 1e6, 1) if math.isfinite(x_s) else None
 
@@ -385,7 +449,9 @@ class Daemon:
         self.keys = m.keys(cfg.robot_id)
         self.lockstep = cfg.clock == "lockstep"
         self._stop = threading.Event()
-        self._steps: queue.Queue = queue.Queue()
+        self._step_subs: list[Any] = []  # lockstep: the step and reset queryables' FIFOs
+        self.lockstep_stats = LockstepStats()
+        self._served_ticks: tuple[int, float] = (0, 0.0)
         self._info_sub: Any = None
         self._camera_sub: Any = None
         self._info_pending: collections.deque[tuple[float, Any]] = collections.deque()
@@ -459,8 +525,18 @@ class Daemon:
 
                 self._info_sub = s.declare_queryable(k.info, zenoh.handlers.FifoChannel(16))
                 self._decls.append(self._info_sub)
-            self._decls.append(s.declare_queryable(k.step, self._on_step))
-            self._decls.append(s.declare_queryable(k.reset, self._on_reset))
+            if self.lockstep:
+                # Step and reset queries wait in Zenoh's FIFOs for the main thread, which
+                # busy-waits for them for lockstep_spin_s after each reply: no Python on Zenoh's
+                # threads, no hand-off between threads, and the ticks run on warm caches.
+                import zenoh
+
+                self._step_subs = [s.declare_queryable(key, zenoh.handlers.FifoChannel(STEP_QUEUE_SIZE))
+                                   for key in (k.step, k.reset)]
+                self._decls.extend(self._step_subs)
+            else:
+                self._decls.append(s.declare_queryable(k.step, self._on_step))
+                self._decls.append(s.declare_queryable(k.reset, self._on_reset))
             if self.lockstep:
                 self._decls.append(s.declare_subscriber(k.internal_camera, self._on_camera_node))
             else:
@@ -643,6 +719,7 @@ class Daemon:
             out["sim_time_s"] = hw.clock.now_s() if hw is not None else None
         out["loop"] = self.stats.summary()
         out["missed_ticks"] = self.misses.summary()
+        out["lockstep"] = self.lockstep_stats.summary() if self.lockstep else None
         sched = self._loop_sched
         out["loop_thread"] = sched.snapshot() if sched is not None else None
         wake = self._cpu_wake
@@ -708,16 +785,13 @@ class Daemon:
             self._info_cost_s = sorted(costs)[len(costs) // 2]  # the median: one stall does not count
 
     def _on_step(self, query: Any) -> None:
-        if not self.lockstep:
-            query.reply(self.keys.step, m.ErrorReply(
-                m.ErrorCode.WRONG_CLOCK_MODE, "the daemon runs in realtime; start it with --clock lockstep").encode())
-            return
-        self._steps.put(query)
+        """Realtime: refused (a lockstep daemon takes step queries from a FIFO)."""
+        query.reply(self.keys.step, m.ErrorReply(
+            m.ErrorCode.WRONG_CLOCK_MODE, "the daemon runs in realtime; start it with --clock lockstep").encode())
 
     def _on_reset(self, query: Any) -> None:
-        if self.lockstep:
-            self._steps.put(query)  # served in order with the steps, on the main thread
-            return
+        """Realtime: reset the world between two ticks (lockstep: from a FIFO, in order with
+        the steps, on the main thread)."""
         try:
             with self._world_lock:
                 reply = self._serve_reset(query)
@@ -771,6 +845,16 @@ class Daemon:
             self._run_realtime()
         return 0
 
+    def _hold_cpu_wake_latency(self) -> CpuWakeLatency | None:
+        """The PM QoS request of ``cpu_wake_latency_us`` while the loop runs (None at -1)."""
+        if self.cfg.cpu_wake_latency_us < 0:
+            return None
+        wake = self._cpu_wake = CpuWakeLatency(self.cfg.cpu_wake_latency_us)
+        if not wake.held:
+            log.warning("CPU wake latency %d us not requested (idle CPUs may halt and wake late): %s",
+                        wake.requested_us, wake.error)
+        return wake
+
     def _run_realtime(self) -> None:
         loop = self.loop
         assert loop is not None
@@ -795,12 +879,7 @@ class Daemon:
                                       os.sched_param(self.cfg.rt_priority))
             except (OSError, AttributeError) as e:
                 log.warning("cannot run the loop under SCHED_FIFO %d: %s", self.cfg.rt_priority, e)
-        wake = None
-        if self.cfg.cpu_wake_latency_us >= 0:
-            wake = self._cpu_wake = CpuWakeLatency(self.cfg.cpu_wake_latency_us)
-            if not wake.held:
-                log.warning("CPU wake latency %d us not requested (idle CPUs may halt and wake late): %s",
-                            wake.requested_us, wake.error)
+        wake = self._hold_cpu_wake_latency()
         # The kernel's account of this thread (on CPU, waiting on the run queue), read at each
         # tick's start: a missed tick says whether this kernel's scheduler took the CPU away.
         sched = self._loop_sched = ThreadSchedClock()
@@ -898,32 +977,65 @@ class Daemon:
         self._sink.frame(frame, with_intr)  # type: ignore[union-attr]
         self._frames_published += 1
 
+    def _next_request(self) -> tuple[Any, float, bool]:
+        """Lockstep: wait for the next step or reset query; returns it (None once stopping),
+        how long it waited and whether it came while busy-waiting. Busy-waits
+        ``lockstep_spin_s`` after the previous reply (sched_yield between polls), then polls
+        with sleeps of 5 % of the idle time so far, 0.2 ms to 5 ms: a request after a long
+        pause waits at most ~5 ms, an idle daemon wakes at most ~200 times a second."""
+        clock = time.monotonic
+        start = clock()
+        spin_until = start + self.cfg.lockstep_spin_s
+        subs = self._step_subs
+        while not self._stop.is_set():
+            for sub in subs:
+                q = _try_take(sub, "step queryable")
+                if q is not None:
+                    now = clock()
+                    return q, now - start, now <= spin_until
+            now = clock()
+            if now < spin_until:
+                _yield_cpu()
+            else:
+                time.sleep(min(IDLE_POLL_MAX_S, max(IDLE_POLL_MIN_S, 0.05 * (now - start))))
+        return None, clock() - start, False
+
     def _run_lockstep(self) -> None:
         gc.collect()
         gc.freeze()  # as in realtime: long-lived objects out of the collector's scans
-        while not self._stop.is_set():
-            try:
-                query = self._steps.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            try:
-                is_reset = str(query.key_expr) == self.keys.reset
-                reply = self._serve_reset(query) if is_reset else self._serve_step(query)
-            except Exception as e:  # noqa: BLE001
-                log.exception("step")
-                reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
-            try:
-                query.reply(str(query.key_expr), reply)
-            except Exception as e:  # noqa: BLE001 - the asking client may be gone
-                log.info("step reply: %s", e)
-            del query
+        wake = self._hold_cpu_wake_latency()
+        clock = time.monotonic
+        stats = self.lockstep_stats
+        try:
+            while True:
+                query, waited, spinning = self._next_request()
+                if query is None:
+                    break
+                taken = clock()
+                self._served_ticks = (0, 0.0)
+                is_reset = False
+                try:
+                    is_reset = str(query.key_expr) == self.keys.reset
+                    reply = self._serve_reset(query) if is_reset else self._serve_step(query)
+                except Exception as e:  # noqa: BLE001
+                    log.exception("step")
+                    reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
+                built = clock()
+                try:
+                    query.reply(str(query.key_expr), reply)
+                except Exception as e:  # noqa: BLE001 - the asking client may be gone
+                    log.info("step reply: %s", e)
+                del query  # the last reference: Zenoh sends the query's final now
+                n_ticks, ticks_s = self._served_ticks
+                stats.served(is_reset, n_ticks, waited, spinning, ticks_s, built - taken, clock() - built)
+        finally:
+            if wake is not None:
+                wake.close()
         # Answer whatever is still queued so no client waits for a timeout.
-        while True:
-            try:
-                q = self._steps.get_nowait()
-            except queue.Empty:
-                break
-            q.reply(str(q.key_expr), m.ErrorReply(m.ErrorCode.INTERNAL, "daemon shutting down").encode())
+        for sub in self._step_subs:
+            while (q := _try_take(sub, "step queryable")) is not None:
+                q.reply(str(q.key_expr), m.ErrorReply(m.ErrorCode.INTERNAL, "daemon shutting down").encode())
+                del q
 
     def _serve_step(self, query: Any) -> bytes:
         loop = self.loop
@@ -943,11 +1055,13 @@ class Daemon:
         every = self.cfg.lockstep_publish == "tick"
         last = req.n_ticks - 1
         with self._world_lock:
+            t0 = time.monotonic()
             for i in range(req.n_ticks):
                 loop.tick(feed_watchdog=True, publish=every or i == last)
                 if cadence and hw.clock.now_s() >= self._next_render_sim_t:
                     self._next_render_sim_t = hw.clock.now_s() + 1.0 / self.cfg.camera_rate_hz
                     self._render_and_publish(cam)
+            self._served_ticks = (req.n_ticks, time.monotonic() - t0)
             if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:
                 self._render_and_publish(cam)
         return loop.step_reply().encode()
@@ -1024,13 +1138,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, metavar="N",
                    help="realtime: SCHED_FIFO priority 1-99 for the control loop thread (default 0: off)")
     p.add_argument("--cpu-wake-latency-us", type=int, metavar="US",
-                   help="realtime: hold every CPU's wake-up latency at US microseconds while running "
+                   help="hold every CPU's wake-up latency at US microseconds while running "
                         "(PM QoS; 0 = idle CPUs poll; -1 = leave alone; default 0)")
     p.add_argument("--clock", choices=["realtime", "lockstep"], help="clock mode (default realtime)")
     p.add_argument("--hardware", choices=["sim", "fake", "real", "hil"], help="devices (default sim)")
     p.add_argument("--no-camera", action="store_true", help="do not render/publish camera frames")
     p.add_argument("--lockstep-camera", choices=["request", "cadence", "off"],
                    help="lockstep rendering (default request)")
+    p.add_argument("--lockstep-spin-s", type=float, metavar="S",
+                   help="lockstep: busy-wait this long after each reply for the next step request (default 0.002; "
+                        "0: poll with sleeps only)")
     g = p.add_argument_group("real and hil hardware (override the [hardware] tables)")
     g.add_argument("--ur-host", help="UR controller address (ur_rtde: fixed ports 30004/29999/30003)")
     g.add_argument("--can-interface", help="python-can interface of the F/T board (real; default socketcan)")
@@ -1103,6 +1220,8 @@ def config_from_args(args: argparse.Namespace) -> DaemonFile:
         over["rt_priority"] = args.rt_priority
     if args.cpu_wake_latency_us is not None:
         over["cpu_wake_latency_us"] = args.cpu_wake_latency_us
+    if args.lockstep_spin_s is not None:
+        over["lockstep_spin_s"] = args.lockstep_spin_s
     if args.clock is not None:
         over["clock"] = args.clock
     if args.hardware is not None:

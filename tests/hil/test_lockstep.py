@@ -6,6 +6,7 @@ workspace box (a joint move whose path leaves the box), latched until reset."""
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -61,6 +62,58 @@ def test_step_advances_simulated_time_exactly(ls_daemon) -> None:
         # nothing moves between steps
         time.sleep(0.2)
         assert c.info()["counters"]["ticks"] == r1.arm.tick
+
+
+def test_info_accounts_for_each_step_request(ls_daemon) -> None:
+    """info ``lockstep`` sums the daemon's time by where it went: the ticks take most of a
+    long step, and serving the steps lies inside the client's own wall time for them."""
+    with ls_daemon.client() as c:
+        c.step(1)
+        a = c.info()["lockstep"]
+        t = time.perf_counter()
+        for _ in range(5):
+            c.step(100)
+        c.step(1)
+        wall = time.perf_counter() - t
+        b = c.info()["lockstep"]
+        c.reset_world()
+        r = c.info()["lockstep"]
+    assert b["requests"] - a["requests"] == 6 and b["resets"] == a["resets"]
+    assert b["ticks"] - a["ticks"] == 501
+    assert 0 <= b["taken_spinning"] - a["taken_spinning"] <= 6
+    d = {k: b[k] - a[k] for k in ("waited_s", "ticks_s", "serve_s", "reply_s")}
+    assert all(v > 0.0 for v in d.values()), d
+    assert d["ticks_s"] < d["serve_s"]  # serving a step includes its ticks
+    assert d["serve_s"] + d["reply_s"] < wall  # each request is served inside the client's wait for it
+    assert d["ticks_s"] > 0.5 * (d["serve_s"] + d["reply_s"])  # 100-tick steps: the ticks dominate
+    assert b["tick_us"] > 0.0 and set(b["per_request_us"]) == {"waited", "ticks", "serve_other", "reply"}
+    assert r["resets"] == b["resets"] + 1 and r["requests"] == b["requests"] and r["ticks"] == b["ticks"]
+    assert r["serve_s"] > b["serve_s"]
+
+
+def test_without_busy_waiting_requests_are_polled_and_the_wake_request_is_held(daemon_factory) -> None:
+    """``--lockstep-spin-s 0``: the daemon only sleeps between polls, still answers every step,
+    none of them "taken while spinning", and an idle pause shows up as waiting. The PM QoS
+    request is held in lockstep too where the device is writable."""
+    d = daemon_factory("--hardware", "fake", "--clock", "lockstep", "--no-camera", "--lockstep-spin-s", "0",
+                       robot_id="ls_nospin")
+    with d.client() as c:
+        r0 = c.step(1)
+        a = c.info()["lockstep"]
+        for _ in range(20):
+            c.step(2)
+        time.sleep(0.3)
+        r1 = c.step(1)
+        info = c.info()
+    b = info["lockstep"]
+    assert r1.arm.tick - r0.arm.tick == 41
+    assert b["requests"] - a["requests"] == 21 and b["taken_spinning"] == a["taken_spinning"] == 0
+    assert b["waited_s"] - a["waited_s"] >= 0.3
+    wake = info["cpu_wake_latency"]
+    if os.access("/dev/cpu_dma_latency", os.W_OK):
+        assert wake["held"] is True and wake["requested_us"] == 0
+    else:
+        assert wake["held"] is False and wake["error"]
 
 
 def test_camera_frame_on_request(ls_daemon) -> None:

@@ -30,6 +30,8 @@ def test_example_config_loads() -> None:
     ("[daemon]\nrobot_id = 'a/b'\n", "robot id"),
     ("[daemon]\ncpu_wake_latency_us = -2\n", "cpu_wake_latency_us"),
     ("[daemon]\ncpu_wake_latency_us = 1.5\n", "cpu_wake_latency_us"),
+    ("[daemon]\nlockstep_spin_s = -0.001\n", "lockstep_spin_s"),
+    ("[daemon]\nlockstep_spin_s = 2.0\n", "lockstep_spin_s"),
 ])
 def test_bad_config_is_rejected(tmp_path: Path, text: str, match: str) -> None:
     p = tmp_path / "d.toml"
@@ -40,9 +42,11 @@ def test_bad_config_is_rejected(tmp_path: Path, text: str, match: str) -> None:
 
 def test_command_line_overrides_the_file() -> None:
     args = build_parser().parse_args(["--config", str(EXAMPLE), "--clock", "lockstep", "--robot-id", "left",
-                                      "--listen", "tcp/127.0.0.1:7500", "--no-camera", "--cpu-wake-latency-us", "-1"])
+                                      "--listen", "tcp/127.0.0.1:7500", "--no-camera", "--cpu-wake-latency-us", "-1",
+                                      "--lockstep-spin-s", "0"])
     f = config_from_args(args)
     assert f.daemon.clock == "lockstep" and f.daemon.robot_id == "left" and f.daemon.cpu_wake_latency_us == -1
+    assert f.daemon.lockstep_spin_s == 0.0 and DaemonConfig().lockstep_spin_s == 0.002
     assert f.daemon.listen == ("tcp/127.0.0.1:7500",) and f.daemon.camera is False
     assert DaemonConfig().listen == ("tcp/127.0.0.1:7447",)
 
@@ -63,6 +67,25 @@ def test_loop_stats_quantiles_match_numpy_over_the_ring() -> None:
         assert s[f"period_p{q}_us"] == pytest.approx(np.percentile(kept, q) * 1e6, rel=1e-12)
         assert s[f"work_p{q}_us"] == pytest.approx(np.percentile(kept / 4, q) * 1e6, rel=1e-12)
     assert s["period_max_us"] == pytest.approx(kept.max() * 1e6, rel=1e-12)
+
+
+def test_lockstep_stats_sum_each_part_and_average_per_request() -> None:
+    from pdlor.daemon import LockstepStats
+
+    st = LockstepStats()
+    s0 = st.summary()
+    assert s0["requests"] == 0 and s0["tick_us"] is None and s0["per_request_us"]["ticks"] is None
+    st.served(False, 10, waited_s=1e-4, spinning=True, ticks_s=2e-3, serve_s=2.5e-3, reply_s=3e-4)
+    st.served(False, 30, waited_s=3e-4, spinning=False, ticks_s=6e-3, serve_s=6.1e-3, reply_s=1e-4)
+    st.served(True, 0, waited_s=2e-4, spinning=True, ticks_s=0.0, serve_s=9e-3, reply_s=2e-4)
+    s = st.summary()
+    assert (s["requests"], s["resets"], s["ticks"], s["taken_spinning"]) == (2, 1, 40, 2)
+    assert s["ticks_s"] == pytest.approx(8e-3) and s["serve_s"] == pytest.approx(17.6e-3)
+    per = s["per_request_us"]
+    assert per["waited"] == pytest.approx(200.0) and per["reply"] == pytest.approx(200.0)
+    assert per["ticks"] == pytest.approx(8e-3 / 3 * 1e6, abs=0.1)
+    assert per["serve_other"] == pytest.approx(9.6e-3 / 3 * 1e6, abs=0.1)
+    assert s["tick_us"] == pytest.approx(200.0)  # 8 ms over 40 ticks
 
 
 def test_json_safe_keeps_json_types_and_replaces_the_rest() -> None:
