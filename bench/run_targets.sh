@@ -46,6 +46,9 @@ run loop_spin_nowake  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 -
 run loop_sleep_nowake "$PY" bench/bench_loop.py --duration-s 20 --cpu-wake-latency-us -1
 run roundtrip_nowake  "$PY" bench/bench_roundtrip.py --cpu-wake-latency-us -1
 run roundtrip_spin_nowake "$PY" bench/bench_roundtrip.py --client-wait spin --cpu-wake-latency-us -1
+# Lockstep without busy-waiting for the next step and without the PM QoS request: what
+# lockstep_spin_s = 0.002 and cpu_wake_latency_us = 0 (the defaults) change
+run lockstep_nospin "$PY" bench/bench_lockstep.py --lockstep-spin-s 0 --cpu-wake-latency-us -1
 if [ -n "${INTERLEAVE:-}" ]; then
   for i in $(seq 1 "$RUNS"); do for k in "${!NAMES[@]}"; do once "$k" "$i"; done; done
 else
