@@ -91,6 +91,39 @@ def test_info_accounts_for_each_step_request(ls_daemon) -> None:
     assert r["serve_s"] > b["serve_s"]
 
 
+def test_two_clients_stepping_at_once_are_served_one_request_at_a_time(ls_daemon) -> None:
+    """Step queries from two clients interleave in the daemon's FIFO and are served whole, one
+    after the other: every reply ends on its own tick, each client's ticks only grow, and the
+    ticks add up."""
+    import threading
+
+    with ls_daemon.client() as c0:
+        start = c0.step(1).arm.tick
+    ends: dict[int, list[int]] = {0: [], 1: []}
+    errors: list[BaseException] = []
+
+    def worker(i: int) -> None:
+        try:
+            with ls_daemon.client() as c:
+                for _ in range(25):
+                    ends[i].append(c.step(4).arm.tick)
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60.0)
+    assert not errors, errors
+    assert all(len(v) == 25 for v in ends.values())
+    for v in ends.values():
+        assert all(b > a for a, b in zip(v, v[1:], strict=False))
+    every = sorted(ends[0] + ends[1])
+    assert len(set(every)) == 50 and all((t - start) % 4 == 0 for t in every)
+    assert every[-1] == start + 200
+
+
 def test_without_busy_waiting_requests_are_polled_and_the_wake_request_is_held(daemon_factory) -> None:
     """``--lockstep-spin-s 0``: the daemon only sleeps between polls, still answers every step,
     none of them "taken while spinning", and an idle pause shows up as waiting. The PM QoS
