@@ -2,7 +2,8 @@
 
 * through the daemon: a client sends step requests of ``n`` ticks (1, 10, 50, 500) and waits
   for each reply (state published once per step);
-* in process: the same control loop (ControlPipeline + SimWorld) without Zenoh, for reference.
+* in process: the same control loop (ControlPipeline + SimWorld) without Zenoh, for reference,
+  with the mean time of each section of a tick (``ControlLoop.tick_sections_s``).
 
 Under each daemon line, where a request's time went (means over the phase): the ticks, the
 rest of the daemon's serving (decode, reply build), the reply hand-off, and what is left: the
@@ -95,6 +96,17 @@ def main() -> None:
         loop.tick(feed_watchdog=True, publish=False)
     wall = time.perf_counter() - t
     print(f"  in process (no Zenoh):    {ticks * dt / wall:6.2f} sim-s per wall-s ({wall / ticks * 1e6:.0f} us per tick)")
+    from pdlor.robot_loop import TICK_SECTIONS
+
+    acc = [0.0] * len(TICK_SECTIONS)  # a second pass, so the sums do not weigh on the timing above
+    n_sec = max(1, ticks // 4)
+    for _ in range(n_sec):
+        loop.tick(feed_watchdog=True, publish=False)
+        for i, v in enumerate(loop.tick_sections_s):
+            acc[i] += v
+    print("    tick sections, mean of another " + str(n_sec) + " ticks (us): "
+          + ", ".join(f"{name} {v / n_sec * 1e6:.0f}" for name, v in zip(TICK_SECTIONS, acc, strict=True))
+          + " (advance: the physics steps and the simulated UR's servo)")
     t = time.perf_counter()
     if hw.world is not None:
         for _ in range(ticks):
