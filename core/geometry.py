@@ -134,6 +134,46 @@ def rotation_angle_rad(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def slerp_quat(q0_xyzw: np.ndarray, q1_xyzw: np.ndarray, s: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions, ``s`` in [0, 1], along the shorter arc."""
+    q0 = np.asarray(q0_xyzw, dtype=np.float64)
+    q1 = np.asarray(q1_xyzw, dtype=np.float64)
+    d = float(np.dot(q0, q1))
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = math.acos(min(1.0, d))
+    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
+
+
+def trapezoid_duration(distance: float, v_max: float, a_max: float) -> tuple[float, float, float]:
+    """(total time, accel time, peak speed) of a rest-to-rest trapezoid over ``distance`` >= 0."""
+    if distance <= 0.0:
+        return 0.0, 0.0, 0.0
+    if distance >= v_max * v_max / a_max:
+        ta = v_max / a_max
+        return distance / v_max + ta, ta, v_max
+    ta = math.sqrt(distance / a_max)
+    return 2.0 * ta, ta, a_max * ta
+
+
+def trapezoid_sample(t: float, T: float, ta: float, vp: float, distance: float) -> tuple[float, float]:
+    """(s, ds/dt) at time ``t`` of the trapezoid from :func:`trapezoid_duration`."""
+    if T <= 0.0 or t >= T:
+        return distance, 0.0
+    if t <= 0.0:
+        return 0.0, 0.0
+    a = vp / ta
+    if t < ta:
+        return 0.5 * a * t * t, a * t
+    if t <= T - ta:
+        return 0.5 * a * ta * ta + vp * (t - ta), vp
+    r = T - t
+    return distance - 0.5 * a * r * r, a * r
+
+
 @dataclass(frozen=True)
 class Pose:
     """Pose of frame ``child`` in frame ``frame`` (``T_frame_child``); metres, unit quaternion."""

@@ -46,7 +46,15 @@ from pdlor.drivers.base import (
     check_vector,
 )
 from pdlor.errors import LimitViolation, SafetyStop
-from pdlor.geometry import Pose, matrix_to_quat, quat_to_matrix, rotation_angle_rad
+from pdlor.geometry import (
+    Pose,
+    matrix_to_quat,
+    quat_to_matrix,
+    rotation_angle_rad,
+    slerp_quat,
+    trapezoid_duration,
+    trapezoid_sample,
+)
 
 if TYPE_CHECKING:
     from pdlor.sim_hardware.world import LabelledBox, SimWorld
@@ -57,33 +65,7 @@ _SERVO_FF_TIMEOUT_S = 0.05
 """Servo velocity feed-forward is dropped if no new target comes within this time."""
 
 
-# ----------------------------------------------------------------------------- profiles
-
-
-def trapezoid_duration(distance: float, v_max: float, a_max: float) -> tuple[float, float, float]:
-    """(total time, accel time, peak speed) of a rest-to-rest trapezoid over ``distance`` >= 0."""
-    if distance <= 0.0:
-        return 0.0, 0.0, 0.0
-    if distance >= v_max * v_max / a_max:
-        ta = v_max / a_max
-        return distance / v_max + ta, ta, v_max
-    ta = math.sqrt(distance / a_max)
-    return 2.0 * ta, ta, a_max * ta
-
-
-def trapezoid_sample(t: float, T: float, ta: float, vp: float, distance: float) -> tuple[float, float]:
-    """(s, ds/dt) at time ``t`` of the trapezoid from :func:`trapezoid_duration`."""
-    if T <= 0.0 or t >= T:
-        return distance, 0.0
-    if t <= 0.0:
-        return 0.0, 0.0
-    a = vp / ta
-    if t < ta:
-        return 0.5 * a * t * t, a * t
-    if t <= T - ta:
-        return 0.5 * a * ta * ta + vp * (t - ta), vp
-    r = T - t
-    return distance - 0.5 * a * r * r, a * r
+# ----------------------------------------------------------------------------- motion generators
 
 
 class _Hold:
@@ -473,7 +455,7 @@ class SimArm(Arm):
                 s = k / n
                 Tk = np.eye(4)
                 Tk[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
-                Tk[:3, :3] = quat_to_matrix(_slerp(q0_r, q1_r, s))
+                Tk[:3, :3] = quat_to_matrix(slerp_quat(q0_r, q1_r, s))
                 r = kin.ik(Tk, qk, frame, tol_m=1e-7, tol_rad=1e-6)
                 if not r.success:
                     raise LimitViolation(f"{self.name}: move_pose unreachable at {100 * s:.0f}% of the path "
@@ -530,17 +512,6 @@ class SimArm(Arm):
             if self._safety is SafetyMode.PROTECTIVE_STOP:
                 self._safety = SafetyMode.NORMAL
                 self.protective_stop_reason = ""
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    d = float(np.dot(q0, q1))
-    if d < 0.0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(min(1.0, d))
-    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
 
 
 # ----------------------------------------------------------------------------- F/T sensor
