@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
+from ruckig import InputParameter, Result, Ruckig, Trajectory
 
 from pdlor.control import _fast
 from pdlor.control._fast import all_finite
@@ -51,7 +52,14 @@ from pdlor.control.safety import SafetyConfig, SafetySupervisor, SafetyVerdict
 from pdlor.control.smoothing import JointSmoother, SmootherConfig
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
 from pdlor.errors import ConfigError, LifecycleError, LimitViolation, SafetyStop
-from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pdlor.geometry import (
+    matrix_to_quat,
+    matrix_to_rotvec,
+    quat_to_matrix,
+    rotation_angle_rad,
+    rotvec_to_matrix,
+    slerp_quat,
+)
 
 
 class Kinematics(Protocol):
@@ -99,6 +107,16 @@ class PipelineConfig:
     ik_max_jump_rad: float = 0.1
     """An IK solution further than this from the last one (any joint) counts as a failure
     (branch flip near a singularity)."""
+    linear_rot_speed_rad_s: float = 1.0
+    """A straight-line move's angular speed limit (rad/s; its linear speed comes with each move)."""
+    linear_rot_accel_rad_s2: float = 4.0
+    """A straight-line move's angular acceleration limit (rad/s^2)."""
+    linear_check_step_m: float = 0.005
+    """A straight-line move's path is checked (IK, joint limits, workspace) before it starts at
+    points this far apart, or :attr:`linear_check_step_rad` of rotation apart, at most
+    :data:`LINEAR_CHECK_POINTS_MAX` points; between them each tick's IK checks it again."""
+    linear_check_step_rad: float = 0.05
+    """See :attr:`linear_check_step_m` (rad)."""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.control_dt_s) and self.control_dt_s > 0):
@@ -107,7 +125,8 @@ class PipelineConfig:
             raise ConfigError("admittance.offset_axes must equal wrench.output_axes")
         if self.pd_force.wrench_axes != self.wrench.output_axes:
             raise ConfigError("pd_force.wrench_axes must equal wrench.output_axes")
-        for name in ("reference_speed_m_s", "reference_speed_rad_s", "ik_max_jump_rad"):
+        for name in ("reference_speed_m_s", "reference_speed_rad_s", "ik_max_jump_rad", "linear_rot_speed_rad_s",
+                     "linear_rot_accel_rad_s2", "linear_check_step_m", "linear_check_step_rad"):
             if not (getattr(self, name) > 0):
                 raise ConfigError(f"{name} must be > 0")
         if self.ik_max_iter < 1:
@@ -157,6 +176,58 @@ def _step_toward(T_from: np.ndarray, T_to: np.ndarray, max_m: float, max_rad: fl
     return out
 
 
+LINEAR_CHECK_POINTS_MAX = 50
+"""At most this many points of a straight-line move are checked before it starts (about 50 us
+of IK each: the check runs in the control loop's thread)."""
+LINEAR_ACCEL_RAMP_S = 0.02
+"""A straight-line move's acceleration ramps up and down in this time (its jerk limit is the
+acceleration over it)."""
+LINEAR_JOINT_SPEED_FRACTION = 0.8
+"""A straight-line move is slowed down where a joint would need more than this fraction of its
+speed or acceleration limit, so that ruckig can follow the line."""
+LINEAR_MAX_JUMP_RAD = 0.25
+"""Between two checked points of a straight-line move no joint may turn further than this (a
+branch flip or a singularity on the way)."""
+
+
+class _LinearPath:
+    """A straight line of frame ``frame`` from ``T0`` to ``T1`` (base): position interpolated,
+    orientation slerped, one path parameter s in [0, 1] on a jerk-limited rest-to-rest profile
+    (ruckig, 1 DoF, computed once): its acceleration ramps in :data:`LINEAR_ACCEL_RAMP_S`, so
+    the joint stream ruckig follows has no acceleration steps (a trapezoid's make the follower
+    overshoot the speed). Time advances one control period per tick."""
+
+    def __init__(self, T0: np.ndarray, T1: np.ndarray, frame: str) -> None:
+        self.T0, self.T1, self.frame = T0, T1, frame
+        self.q0_r, self.q1_r = matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3])
+        self.t = 0.0
+        self.T = 0.0
+        self._traj: Trajectory | None = None
+
+    def set_timing(self, sdot_max: float, sddot_max: float) -> None:
+        """Peak ds/dt and d2s/dt2 of the profile (1/s, 1/s^2)."""
+        otg, inp, traj = Ruckig(1), InputParameter(1), Trajectory(1)
+        inp.current_position, inp.target_position = [0.0], [1.0]
+        inp.max_velocity, inp.max_acceleration = [sdot_max], [sddot_max]
+        inp.max_jerk = [sddot_max / LINEAR_ACCEL_RAMP_S]
+        if otg.calculate(inp, traj) not in (Result.Working, Result.Finished):
+            raise LimitViolation(f"linear move: no profile for ds/dt {sdot_max:g}, d2s/dt2 {sddot_max:g}")
+        self._traj, self.T = traj, float(traj.duration)
+
+    def pose_at(self, s: float) -> np.ndarray:
+        out = np.eye(4)
+        out[:3, 3] = (1.0 - s) * self.T0[:3, 3] + s * self.T1[:3, 3]
+        out[:3, :3] = quat_to_matrix(slerp_quat(self.q0_r, self.q1_r, s))
+        return out
+
+    def advance(self, dt: float) -> tuple[np.ndarray, bool]:
+        """The pose ``dt`` later, and whether that is the end."""
+        self.t += dt
+        if self._traj is None or self.t >= self.T:
+            return self.pose_at(1.0), True
+        return self.pose_at(min(1.0, max(0.0, self._traj.at_time(self.t)[0][0]))), False
+
+
 class ControlPipeline:
     """One control tick per :meth:`tick`; see the module docstring. Not thread-safe."""
 
@@ -190,9 +261,14 @@ class ControlPipeline:
         self._keep_goal = False
         self._q_ik = np.zeros(6)
         self._q_joint_target: np.ndarray | None = None
+        self._path: _LinearPath | None = None
+        self._q_path = np.zeros(6)
         self._goal = np.eye(4)
         self._last_T_cmd: np.ndarray | None = None
         self._ik_kw = {"tol_m": c.ik_tol_m, "tol_rad": c.ik_tol_rad, "max_iter": c.ik_max_iter}
+        # a linear move's joints are taken as they are (finite differences within the limits):
+        # a tighter IK keeps its solver noise out of the acceleration and jerk
+        self._path_ik_kw = {"tol_m": 1e-9, "tol_rad": 1e-8, "max_iter": c.ik_max_iter}
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -242,6 +318,8 @@ class ControlPipeline:
         self._goal = T.copy()
         self._q_ik = q.copy()
         self._q_joint_target = None
+        self._path = None
+        self.smoother.set_goal_limits(None, None)
         self.wrench.reset_filter()
         self._initialized = True
         self._stopping = False
@@ -253,21 +331,124 @@ class ControlPipeline:
             return
         self._mode = mode
         self._q_joint_target = None
+        self._path = None
         if self._initialized:
             self._rereference_from_command(keep_goal=False)
 
-    def set_joint_target(self, q_rad: np.ndarray, now_s: float | None = None) -> None:
-        """POSITION mode target (rad). Raises LimitViolation (NaN/inf/len/limits/workspace)
-        or LifecycleError (other mode); nothing is applied then."""
+    def set_joint_target(self, q_rad: np.ndarray, now_s: float | None = None, speed_rad_s: float | None = None,
+                         accel_rad_s2: float | None = None) -> None:
+        """POSITION mode target (rad), reached at rest by a jerk-limited, time-synchronised
+        joint move. ``speed_rad_s`` / ``accel_rad_s2``: caps on every joint's speed and
+        acceleration for this move (UR ``movej``'s v and a: the leading joint reaches them),
+        under the smoother's limits; None: those limits (a servo stream). Raises
+        LimitViolation (NaN/inf/len/limits/workspace, a cap not > 0) or LifecycleError (other
+        mode); nothing is applied then."""
         if self._mode is not ControlMode.POSITION:
             raise LifecycleError(f"set_joint_target needs POSITION mode (now {self._mode.value})")
         q = self.safety.validate_joint_command(q_rad)
+        for name, v in (("speed_rad_s", speed_rad_s), ("accel_rad_s2", accel_rad_s2)):
+            if v is not None and not (math.isfinite(v) and v > 0.0):
+                raise LimitViolation(f"{name} must be finite and > 0, got {v!r}")
         if self.safety.recovery:
             why = self.safety.recovery_violation(q)
             if why is not None:
                 raise SafetyStop(f"joint target refused: {why}")
+        self.smoother.set_goal_limits(speed_rad_s, accel_rad_s2)
         self._q_joint_target = q.copy()
+        self._path = None
         self._feed(now_s)
+
+    def move_linear(self, T_base_goal: np.ndarray, frame: str, speed_m_s: float, accel_m_s2: float,
+                    now_s: float | None = None) -> np.ndarray:
+        """POSITION mode: move frame ``frame`` (``tool0``, ``flange``, ``peg0``...) in a straight
+        line from the pose of the current command to ``T_base_goal`` (T_base_<frame>), at most
+        ``speed_m_s`` / ``accel_m_s2`` along the line and ``linear_rot_speed_rad_s`` /
+        ``linear_rot_accel_rad_s2`` in rotation (UR ``movel``), reached at rest. Each tick
+        solves the IK of the next pose on the line and ruckig follows that stream.
+
+        Before anything moves the path is checked at points ``linear_check_step_m`` /
+        ``linear_check_step_rad`` apart (at most :data:`LINEAR_CHECK_POINTS_MAX`): IK, joint
+        limits, the workspace box, no branch flip. A path that fails raises LimitViolation and
+        nothing changes; in RECOVERY the goal must reduce the violation (SafetyStop otherwise).
+        If a tick's IK fails on the way (between the checked points) the arm stops on the line
+        at the last good point (the tick's status says ``ik_failed: linear move ...``).
+        Returns the joints at the goal."""
+        if self._mode is not ControlMode.POSITION:
+            raise LifecycleError(f"a linear move needs POSITION mode (now {self._mode.value})")
+        if not self._initialized:
+            raise LifecycleError("a linear move needs a first tick (no joint state yet)")
+        for name, v in (("speed_m_s", speed_m_s), ("accel_m_s2", accel_m_s2)):
+            if not (math.isfinite(v) and v > 0.0):
+                raise LimitViolation(f"{name} must be finite and > 0, got {v!r}")
+        T1 = np.asarray(T_base_goal, dtype=np.float64)
+        if T1.shape != (4, 4) or not all_finite(T1.ravel()):
+            raise LimitViolation("linear move: the goal must be a finite 4x4 matrix")
+        c = self.cfg
+        q = self.smoother.position
+        T0 = self.kin.fk(q, frame)
+        L = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+        th = rotation_angle_rad(T0[:3, :3], T1[:3, :3])
+        n = max(2, math.ceil(max(L / c.linear_check_step_m, th / c.linear_check_step_rad)))
+        n = min(n, LINEAR_CHECK_POINTS_MAX)
+        path = _LinearPath(T0, T1, frame)
+        q_k = q
+        steps = []  # joint steps between consecutive checked points
+        for k in range(1, n + 1):
+            s = k / n
+            r = self.kin.ik(path.pose_at(s), q_k, frame, **self._ik_kw)
+            if not r.success:
+                raise LimitViolation(f"linear move unreachable at {100 * s:.0f}% of the path ({r.message})")
+            if float(np.max(np.abs(r.q_rad - q_k))) > LINEAR_MAX_JUMP_RAD:
+                raise LimitViolation(f"linear move passes a singularity or a joint flip at {100 * s:.0f}% of the path")
+            why = self.safety.joint_command_violation(r.q_rad, None, None)
+            if why is not None:
+                raise LimitViolation(f"linear move at {100 * s:.0f}% of the path: {why}")
+            steps.append(r.q_rad - q_k)
+            q_k = r.q_rad
+        # Timing: one path parameter s in [0, 1] on a rest-to-rest profile whose peak ds/dt
+        # and d2s/dt2 keep the line within speed_m_s / accel_m_s2, the rotation within its
+        # limits and every joint within LINEAR_JOINT_SPEED_FRACTION of its speed limit (a
+        # fraction of it again in RECOVERY) and of its acceleration limit, from the joint steps
+        # between the checked points (near a singularity the joints turn fast: the line slows
+        # down there).
+        scale = c.safety.recovery_speed_scale if self.safety.recovery else 1.0
+        v_lim = LINEAR_JOINT_SPEED_FRACTION * scale * np.asarray(self.smoother.cfg.v_max_rad_s)
+        sdot, sddot = math.inf, math.inf
+        if L > 0.0:
+            sdot, sddot = speed_m_s / L, accel_m_s2 / L
+        if th > 0.0:
+            sdot = min(sdot, c.linear_rot_speed_rad_s / th)
+            sddot = min(sddot, c.linear_rot_accel_rad_s2 / th)
+        # A joint's acceleration along the line is q'' sdot^2 + q' sddot (q' = dq/ds, q'' = its
+        # change along s): half of the acceleration limit is left to each term.
+        a_half = 0.5 * LINEAR_JOINT_SPEED_FRACTION * np.asarray(self.smoother.cfg.a_max_rad_s2)
+        d1 = np.asarray(steps) * n  # q' per segment
+        rate = np.max(np.abs(d1), axis=0)
+        bend = np.max(np.abs(np.diff(d1, axis=0)), axis=0) * n if n > 1 else np.zeros(6)
+        k = rate > 0.0
+        if np.any(k):
+            sdot = min(sdot, float(np.min(v_lim[k] / rate[k])))
+            sddot = min(sddot, float(np.min(a_half[k] / rate[k])))
+        k = bend > 0.0
+        if np.any(k):
+            sdot = min(sdot, float(np.sqrt(np.min(a_half[k] / bend[k]))))
+        if math.isfinite(sdot):
+            path.set_timing(sdot, sddot)
+        if self.safety.recovery:
+            why = self.safety.recovery_violation(q_k)
+            if why is not None:
+                raise SafetyStop(f"linear move refused: {why}")
+        self.smoother.set_goal_limits(None, None)
+        self._q_joint_target = None
+        self._path = path
+        self._q_path = q.copy()
+        self._feed(now_s)
+        return q_k.copy()
+
+    @property
+    def moving_linear(self) -> bool:
+        """A straight-line move is under way."""
+        return self._path is not None
 
     def set_target_pose(self, T_base: np.ndarray, now_s: float | None = None,
                         frame: str | None = None) -> None:
@@ -337,6 +518,33 @@ class ControlPipeline:
         position."""
         return self.safety.reset(allow_recovery)
 
+    def _path_target(self) -> tuple[bool, str]:
+        """The next point of the linear move: (stream it, status). At the end, or when the IK
+        fails, the move becomes a joint goal (reached at rest): the end, or the last good point."""
+        path = self._path
+        assert path is not None
+        T_next, done = path.advance(self.cfg.control_dt_s)
+        r = self.kin.ik(T_next, self._q_path, path.frame, **self._path_ik_kw)
+        why = None
+        if not r.success:
+            why = f"ik_failed: linear move at t={path.t:.3f} s of {path.T:.3f} s: {r.message}"
+        elif float(np.max(np.abs(r.q_rad - self._q_path))) > self.cfg.ik_max_jump_rad:
+            why = "ik_failed: linear move: solution jumped (branch flip or singularity)"
+        else:
+            v = self.safety.joint_command_violation(r.q_rad, None, None)
+            if v is not None:
+                why = f"target_rejected: linear move: {v}"
+        if why is not None:
+            self._path = None
+            self._q_joint_target = self._q_path.copy()  # stop on the line, at the last good point
+            return False, why
+        self._q_path = r.q_rad
+        if done:
+            self._path = None
+            self._q_joint_target = r.q_rad.copy()  # settle at rest on the goal
+            return False, "ok"
+        return True, "ok"
+
     # ------------------------------------------------------------------ the tick
     def _out(self, q, dq, verdict, T, ik_ok, status, w) -> PipelineOutput:
         return PipelineOutput(q, dq, self._mode, verdict, T, ik_ok, status,
@@ -373,6 +581,7 @@ class ControlPipeline:
         if verdict.decelerate:
             if verdict.protective_stop and not self._stopping:
                 self._q_joint_target = None  # never resume an old target after a stop
+            self._path = None  # a line cannot be resumed from where the braking ends
             self._stopping = True
             self._keep_goal = not verdict.protective_stop
             q, dq = self.smoother.stop_update()
@@ -398,8 +607,13 @@ class ControlPipeline:
         status = "ok"
         T_cmd = None
         if self._mode is ControlMode.POSITION:
-            target = self.smoother.position if self._q_joint_target is None else self._q_joint_target
             stream = False
+            if self._path is not None:
+                stream, status = self._path_target()
+                ik_ok = not status.startswith("ik_failed")
+            target = self.smoother.position if self._q_joint_target is None else self._q_joint_target
+            if stream:
+                target = self._q_path
         else:
             ctrl = self.controller
             ref = ctrl.reference
@@ -422,9 +636,14 @@ class ControlPipeline:
                     self._q_ik = ik.q_rad
             target = self._q_ik
             stream = True
-        # 4. ruckig: v/a/j-limited, a stream follower for the IK output, a goal otherwise
+        # 4. ruckig: v/a/j-limited, a stream follower for the IK output, a goal otherwise; a
+        # linear move's point exactly where that stays within the limits
         q_prev = self.smoother.position
-        q, dq = self.smoother.track(target) if stream else self.smoother.update(target)
+        exact = self.smoother.take_exact(target) if stream and self._path is not None else None
+        if exact is not None:
+            q, dq = exact
+        else:
+            q, dq = self.smoother.track(target) if stream else self.smoother.update(target)
         why = self.safety.joint_command_violation(q, q_prev, dt, workspace=False)
         if why is not None:
             q, dq = self.smoother.stop_update()

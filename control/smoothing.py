@@ -35,6 +35,7 @@ A non-finite target or a ruckig error never raises in the loop: that cycle brake
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,6 +126,10 @@ class JointSmoother:
         self._v_stream = c.stream_velocity_fraction * self._vmax
         self._lead_s = c.stream_horizon_s - c.dt_s
         self._inv_dt = 1.0 / c.dt_s
+        self._amax_cfg = np.asarray(c.a_max_rad_s2, dtype=np.float64)
+        self._jmax_cfg = np.asarray(c.j_max_rad_s3, dtype=np.float64)
+        self._goal_v_cap: float | None = None
+        self._goal_a_cap: float | None = None
         self._inp.max_velocity = list(c.v_max_rad_s)
         self._q = np.zeros(6)
         self._dq = np.zeros(6)
@@ -154,7 +159,45 @@ class JointSmoother:
         self._speed_scale = s
         self._vmax = self._vmax_cfg * s
         self._v_stream = self.cfg.stream_velocity_fraction * self._vmax
-        self._inp.max_velocity = self._vmax.tolist()
+        self._apply_limits()
+
+    @property
+    def goal_limits(self) -> tuple[float | None, float | None]:
+        """The caps :meth:`set_goal_limits` set (rad/s, rad/s^2); None: the configured limits."""
+        return self._goal_v_cap, self._goal_a_cap
+
+    def set_goal_limits(self, v_rad_s: float | None = None, a_rad_s2: float | None = None) -> None:
+        """Caps on every joint's speed and acceleration for :meth:`update` (a joint move's
+        ``v`` and ``a``, as UR's ``movej``: with time synchronisation the leading joint reaches
+        them, the others move slower), under the configured limits (and the speed scale);
+        None: no cap. :meth:`track` and :meth:`stop_update` keep the configured limits."""
+        caps = []
+        for name, v in (("v_rad_s", v_rad_s), ("a_rad_s2", a_rad_s2)):
+            if v is not None:
+                v = float(v)
+                if not (math.isfinite(v) and v > 0.0):
+                    raise LimitViolation(f"{name} must be finite and > 0, got {v!r}")
+            caps.append(v)
+        self._goal_v_cap, self._goal_a_cap = caps
+        self._apply_limits()
+
+    def _apply_limits(self) -> None:
+        """Ruckig's speed and acceleration limits for the current mode."""
+        inp, c = self._inp, self.cfg
+        if self._mode == self._GOAL:
+            v, a = self._vmax, self._amax_cfg
+            if self._goal_v_cap is not None:
+                v = np.minimum(v, self._goal_v_cap)
+            if self._goal_a_cap is not None:
+                a = np.minimum(a, self._goal_a_cap)
+            inp.max_velocity = v.tolist()
+            inp.max_acceleration = a.tolist()
+        elif self._mode == self._STREAM:
+            inp.max_velocity = self._vmax.tolist()
+            inp.max_acceleration = list(c.a_max_rad_s2)
+        else:
+            inp.max_velocity = self._vmax.tolist()
+            inp.max_acceleration = list(c.stop_a_max_rad_s2)
 
     @property
     def position(self) -> np.ndarray:
@@ -178,19 +221,18 @@ class JointSmoother:
         if mode == self._STOP:
             inp.control_interface = ControlInterface.Velocity
             inp.synchronization = Synchronization.No
-            inp.max_acceleration = list(c.stop_a_max_rad_s2)
             inp.max_jerk = list(c.stop_j_max_rad_s3)
             inp.minimum_duration = None
         else:
             inp.control_interface = ControlInterface.Position
             inp.synchronization = Synchronization.Phase
-            inp.max_acceleration = list(c.a_max_rad_s2)
             inp.max_jerk = list(c.j_max_rad_s3)
             inp.minimum_duration = c.stream_horizon_s if mode == self._STREAM else None
         inp.target_acceleration = self._zeros
         if mode != self._STREAM:
             self._prev_target = None
         self._mode = mode
+        self._apply_limits()
 
     def reset(self, q_rad: np.ndarray, dq_rad_s: np.ndarray | None = None,
               ddq_rad_s2: np.ndarray | None = None) -> None:
@@ -292,6 +334,34 @@ class JointSmoother:
             self._prev_target = None
             return self._brake_instead(res)
         self.last_result = res
+        return self._q.copy(), self._dq.copy()
+
+    def take_exact(self, q_target_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """One cycle that lands exactly on ``q_target_rad`` if that stays within the speed
+        (scaled), acceleration and jerk limits, by finite differences from the current state
+        (for a stream that is smooth and feasible by construction, such as a planned
+        straight-line move, which ruckig's stream follower would only distort); returns
+        (q, dq), or None (nothing changed) when it would not: then use :meth:`track`."""
+        tgt = self._check_target(q_target_rad, "take_exact")
+        if tgt is None:
+            return None
+        inv = self._inv_dt
+        v = (tgt - self._q) * inv
+        a = (v - self._dq) * inv
+        j = (a - self._ddq) * inv
+        if (np.any(np.abs(v) > self._vmax) or np.any(np.abs(a) > self._amax_cfg)
+                or np.any(np.abs(j) > self._jmax_cfg)):
+            return None
+        self._set_mode(self._STREAM)
+        self._q[:] = tgt
+        self._dq[:] = v
+        self._ddq[:] = a
+        inp = self._inp
+        inp.current_position = self._q.tolist()
+        inp.current_velocity = self._dq.tolist()
+        inp.current_acceleration = self._ddq.tolist()
+        self._prev_target = tgt
+        self.last_result = Result.Working
         return self._q.copy(), self._dq.copy()
 
     def stop_update(self) -> tuple[np.ndarray, np.ndarray]:

@@ -444,18 +444,20 @@ class ControlLoop:
             return ""
         if t == m.MsgType.MOVE_JOINT:
             self._require_mode("move_joint", ControlMode.POSITION)
-            p.set_joint_target(msg.q_rad)  # type: ignore[attr-defined]
+            p.set_joint_target(msg.q_rad, speed_rad_s=msg.speed_rad_s,  # type: ignore[attr-defined]
+                               accel_rad_s2=msg.accel_rad_s2)  # type: ignore[attr-defined]
             p.safety.disarm_watchdog()  # a one-shot move is not a command stream
             return ""
         if t == m.MsgType.MOVE_POSE:
             self._require_mode("move_pose", ControlMode.POSITION)
+            if not p.initialized:
+                raise LimitViolation("move_pose: no arm state yet")
             pose = Pose(msg.pose_b[:3], msg.pose_b[3:7])  # type: ignore[attr-defined]
-            q0 = p.smoother.position if p.smoother.initialized else self._last_state.q_rad  # type: ignore[union-attr]
-            res = self.hw.kinematics.ik(pose.matrix(), q0, self.cfg.move_pose_frame)
-            if not res.success:
-                raise LimitViolation(f"move_pose: no IK solution ({res.message}; "
-                                     f"position error {res.position_error_m:.3g} m)")
-            p.set_joint_target(res.q_rad)
+            try:
+                p.move_linear(pose.matrix(), self.cfg.move_pose_frame, msg.speed_m_s,  # type: ignore[attr-defined]
+                              msg.accel_m_s2)  # type: ignore[attr-defined]
+            except LimitViolation as e:
+                raise LimitViolation(f"move_pose: {e}") from None
             p.safety.disarm_watchdog()
             return ""
         if t == m.MsgType.STOP:

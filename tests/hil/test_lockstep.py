@@ -14,6 +14,7 @@ import pytest
 
 from pdlor import messages as m
 from pdlor.errors import LimitViolation
+from pdlor.geometry import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
 
 pytestmark = pytest.mark.hil
 
@@ -202,12 +203,17 @@ def test_force_trip_in_contact_reset_recovery_retreat_normal(daemon_factory) -> 
     with d.client() as c:
         r = c.step(5)
         p = r.arm.tcp_pose_b.copy()
-        p[2] = 0.19  # tool0 just above the contact with the middle tool flange
+        # tool0 just above the middle tool flange, turned 60 degrees about its axis: at home the
+        # pegs stand over the holes; turned, they land on the flat face between them
+        p[2] = 0.19
+        p[3:7] = matrix_to_quat(quat_to_matrix(p[3:7]) @ rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 3])))
         c.step(1, m.MovePose(p, speed_m_s=0.1))
-        c.step(500)
-        c.step(500)
-        p[2] = 0.17  # then slowly down into it
-        c.step(1, m.MovePose(p, speed_m_s=0.005))
+        _step_until(c, lambda r: abs(r.arm.tcp_pose_b[2] - 0.19) < 1e-4 and np.max(np.abs(r.arm.dq_rad_s)) < 1e-3,
+                    n=50, max_ticks=5000)
+        # then down onto it at 2 cm/s: the stop comes with the drives' targets in the face, so
+        # the force persists after it
+        p[2] = 0.17
+        c.step(1, m.MovePose(p, speed_m_s=0.02))
         r = _step_until(c, lambda r: r.safety.latched)
         assert r.safety.rule == m.SafetyRule.FORCE_LIMIT and "force" in r.safety.reason
         assert r.arm.protective_stop and r.arm.safety_mode == 3  # UR PROTECTIVE_STOP
@@ -285,3 +291,34 @@ def test_reset_world_to_a_joint_state_and_a_pose(ls_daemon) -> None:
         assert np.linalg.norm(r.arm.tcp_pose_b[:3] - p[:3]) < 1e-4
         with pytest.raises(LimitViolation, match="unreachable"):
             c.reset_world(pose_b=np.r_[3.0, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0])
+
+
+@pytest.mark.slow
+def test_move_pose_and_move_joint_keep_their_speeds_through_the_daemon(daemon_factory) -> None:
+    """Through Zenoh and the simulated UR10: ``move_pose`` runs tool0 along a straight line at
+    its ``speed_m_s``; ``move_joint``'s leading joint at its ``speed_rad_s`` (measured state)."""
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_speed")
+    with d.client() as c:
+        r = c.step(5)
+        p0 = r.arm.tcp_pose_b.copy()
+        p1 = p0.copy()
+        p1[:3] += np.array([0.06, -0.04, 0.05])
+        c.step(1, m.MovePose(p1, speed_m_s=0.05, accel_m_s2=0.5))
+        P = []
+        for _ in range(900):  # 1.8 s: the move takes 1.78 s
+            r = c.step(2)
+            P.append(r.arm.tcp_pose_b[:3].copy())
+        P = np.array(P)
+        speed = np.linalg.norm(np.diff(P, axis=0), axis=1) / 0.004
+        assert 0.048 < np.max(speed) < 0.0515
+        u = (p1[:3] - p0[:3]) / np.linalg.norm(p1[:3] - p0[:3])
+        rel = P - p0[:3]
+        assert np.max(np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)) < 2e-4  # a straight line
+        r = c.step(100)
+        assert np.allclose(r.arm.tcp_pose_b[:3], p1[:3], atol=2e-4)
+        q0 = r.arm.q_rad.copy()
+        c.step(1, m.MoveJoint(q0 + np.array([0.4, -0.2, 0.1, 0.0, 0.0, 0.3]), speed_rad_s=0.25, accel_rad_s2=1.0))
+        Q = np.array([c.step(2).arm.q_rad for _ in range(1000)])
+        v = np.abs(np.diff(Q, axis=0)) / 0.004
+        assert 0.24 < np.max(v[:, 0]) < 0.26  # the leading joint cruises at 0.25 rad/s
+        assert np.allclose(Q[-1], q0 + np.array([0.4, -0.2, 0.1, 0.0, 0.0, 0.3]), atol=2e-3)
