@@ -401,8 +401,10 @@ class LockstepStats:
         self.reply_s = 0.0
 
     def served(self, is_reset: bool, n_ticks: int, waited_s: float, spinning: bool, ticks_s: float,
-               serve_s: float, reply_s: float) -> None:
-        """One request: ``waited_s`` idle before it was taken (``spinning``: while busy-waiting)."""
+               serve_s: float) -> None:
+        """One request, counted before its reply goes out (so a client that asks for the info
+        right after its reply sees it): ``waited_s`` idle before it was taken (``spinning``:
+        while busy-waiting)."""
         if is_reset:
             self.resets += 1
         else:
@@ -412,6 +414,9 @@ class LockstepStats:
         self.waited_s += waited_s
         self.ticks_s += ticks_s
         self.serve_s += serve_s
+
+    def replied(self, reply_s: float) -> None:
+        """The hand-off of that request's reply to Zenoh took ``reply_s``."""
         self.reply_s += reply_s
 
     def summary(self) -> dict[str, Any]:
@@ -1021,13 +1026,14 @@ class Daemon:
                     log.exception("step")
                     reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
                 built = clock()
+                n_ticks, ticks_s = self._served_ticks
+                stats.served(is_reset, n_ticks, waited, spinning, ticks_s, built - taken)
                 try:
                     query.reply(str(query.key_expr), reply)
                 except Exception as e:  # noqa: BLE001 - the asking client may be gone
                     log.info("step reply: %s", e)
                 del query  # the last reference: Zenoh sends the query's final now
-                n_ticks, ticks_s = self._served_ticks
-                stats.served(is_reset, n_ticks, waited, spinning, ticks_s, built - taken, clock() - built)
+                stats.replied(clock() - built)
         finally:
             if wake is not None:
                 wake.close()

@@ -75,9 +75,13 @@ def test_lockstep_stats_sum_each_part_and_average_per_request() -> None:
     st = LockstepStats()
     s0 = st.summary()
     assert s0["requests"] == 0 and s0["tick_us"] is None and s0["per_request_us"]["ticks"] is None
-    st.served(False, 10, waited_s=1e-4, spinning=True, ticks_s=2e-3, serve_s=2.5e-3, reply_s=3e-4)
-    st.served(False, 30, waited_s=3e-4, spinning=False, ticks_s=6e-3, serve_s=6.1e-3, reply_s=1e-4)
-    st.served(True, 0, waited_s=2e-4, spinning=True, ticks_s=0.0, serve_s=9e-3, reply_s=2e-4)
+    st.served(False, 10, waited_s=1e-4, spinning=True, ticks_s=2e-3, serve_s=2.5e-3)
+    assert st.summary()["requests"] == 1 and st.reply_s == 0.0  # counted before its reply goes out
+    st.replied(3e-4)
+    st.served(False, 30, waited_s=3e-4, spinning=False, ticks_s=6e-3, serve_s=6.1e-3)
+    st.replied(1e-4)
+    st.served(True, 0, waited_s=2e-4, spinning=True, ticks_s=0.0, serve_s=9e-3)
+    st.replied(2e-4)
     s = st.summary()
     assert (s["requests"], s["resets"], s["ticks"], s["taken_spinning"]) == (2, 1, 40, 2)
     assert s["ticks_s"] == pytest.approx(8e-3) and s["serve_s"] == pytest.approx(17.6e-3)
