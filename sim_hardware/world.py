@@ -477,13 +477,17 @@ class SimWorld:
         # Semantic map for segmentation: (body, link) -> (class, instance).
         self._labels: dict[tuple[int, int], tuple[str, str]] = {}
 
-        # Floor: infinite collision plane, a large thin box as its visual (the tiny renderer
-        # draws boxes reliably).
+        # Floor: a 6 m x 6 m slab, 0.1 m thick, top face at z = floor_height_m (collision), a
+        # thin box as its visual (the tiny renderer draws boxes reliably). Not an infinite plane:
+        # a plane's bounding box overlaps every link, so every physics step tested each arm link
+        # against it (about 3 us per step); the slab is only tested by links that reach down to it.
         fz = cfg.floor_height_m
-        col = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[3.0, 3.0, 0.05], collisionFramePosition=[0, 0, -0.05],
+                                      physicsClientId=cid)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[3.0, 3.0, 0.005], visualFramePosition=[0, 0, -0.005],
                                    rgbaColor=CLASS_COLOURS_RGBA["floor"], physicsClientId=cid)
-        self.floor_id = pb.createMultiBody(0.0, col, vis, basePosition=[0, 0, fz], physicsClientId=cid)
+        self.floor_id = pb.createMultiBody(0.0, col, vis, basePosition=[0, 0, fz], useMaximalCoordinates=True,
+                                           physicsClientId=cid)
 
         # Arm with the tool chain.
         urdf, self._frame_links = _arm_urdf(cfg)
@@ -556,39 +560,34 @@ class SimWorld:
         leg_h = top_z - sz - cfg.floor_height_m
         if leg_h < 0.0:
             raise ConfigError("rack_pose_b: rack top must be at least its thickness above the floor")
-        # Rack: top plate (base of the multibody) plus four legs as links (one visual each).
-        plate_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2],
-                                            collisionFramePosition=[0, 0, -sz / 2], physicsClientId=cid)
-        plate_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[sx / 2, sy / 2, sz / 2],
-                                         visualFramePosition=[0, 0, -sz / 2], rgbaColor=c["rack"], physicsClientId=cid)
-        leg_shapes_c, leg_shapes_v, leg_pos = [], [], []
+        # Rack: top plate and four legs, one static body with a compound shape (boxes).
+        ext = [[sx / 2, sy / 2, sz / 2]]
+        pos = [[0.0, 0.0, -sz / 2]]
         if leg_h > 1e-4:
             lw = 0.03
             for lx in (-sx / 2 + lw / 2, sx / 2 - lw / 2):
                 for ly in (-sy / 2 + lw / 2, sy / 2 - lw / 2):
-                    leg_shapes_c.append(pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[lw / 2, lw / 2, leg_h / 2],
-                                                                physicsClientId=cid))
-                    leg_shapes_v.append(pb.createVisualShape(pb.GEOM_BOX, halfExtents=[lw / 2, lw / 2, leg_h / 2],
-                                                             rgbaColor=c["rack"], physicsClientId=cid))
-                    leg_pos.append([lx, ly, -sz - leg_h / 2])
-        n = len(leg_pos)
+                    ext.append([lw / 2, lw / 2, leg_h / 2])
+                    pos.append([lx, ly, -sz - leg_h / 2])
+        n = len(ext)
+        col = pb.createCollisionShapeArray([pb.GEOM_BOX] * n, halfExtents=ext, collisionFramePositions=pos,
+                                           physicsClientId=cid)
+        vis = pb.createVisualShapeArray([pb.GEOM_BOX] * n, halfExtents=ext, visualFramePositions=pos,
+                                        rgbaColors=[c["rack"]] * n, physicsClientId=cid)
         pos_w, quat_w = _pq(T_WORLD_BASE @ self.T_base_rack)
-        self.rack_id = pb.createMultiBody(
-            0.0, plate_col, plate_vis, basePosition=pos_w, baseOrientation=quat_w,
-            linkMasses=[0.0] * n, linkCollisionShapeIndices=leg_shapes_c, linkVisualShapeIndices=leg_shapes_v,
-            linkPositions=leg_pos, linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
-            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
-            linkJointTypes=[pb.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n, physicsClientId=cid)
-        for li in range(-1, n):
-            self._labels[(self.rack_id, li)] = ("rack", "rack")
+        self.rack_id = pb.createMultiBody(0.0, col, vis, basePosition=pos_w, baseOrientation=quat_w,
+                                          useMaximalCoordinates=True, physicsClientId=cid)
+        self._labels[(self.rack_id, -1)] = ("rack", "rack")
 
-        # Tool flanges: generated meshes with real blind holes. The body (base of the multibody)
-        # and each hole's wall+bottom (one link each, no collision of its own) are separate
-        # visuals so that every hole is its own segmentation instance. Collision: the same
-        # surfaces as one concave triangle mesh (static body), so pegs can enter the holes.
-        # Tool frame: centre of the top face, z pointing down into the flange (the insertion
-        # direction, like tool0 z when inserting).
+        # Tool flanges: generated meshes with real blind holes. The flange body and each hole's
+        # wall+bottom (a body of its own, visual only) are separate visuals so that every hole
+        # is its own segmentation instance. Collision: the same surfaces as one concave triangle
+        # mesh on the flange body, so pegs can enter the holes. Every static body is a
+        # maximal-coordinate rigid body (a fixed-base multibody costs a forward-dynamics pass per
+        # physics step even when nothing in it can move). Tool frame: centre of the top face, z
+        # pointing down into the flange (the insertion direction, like tool0 z when inserting).
         self.tool_ids: list[int] = []
+        self._hole_ids: list[list[int]] = []
         self._T_rack_tool0: list[np.ndarray] = []
         th = cfg.tool_flange_thickness_m
         g = cfg.tool_geometry
@@ -602,28 +601,25 @@ class SimWorld:
         hole_objs = [str(write_obj(hm, f"tool_hole{j}")) for j, hm in enumerate(hole_meshes)]
         solid_obj = str(write_obj(solid, "tool_flange_collision"))
         flip = rpy_matrix((0, 0, 0), (math.pi, 0.0, 0.0))  # z down
-        k = len(hole_objs)
         for i, tp in enumerate(cfg.tools):
             T_rack_tool = rpy_matrix((tp.x_m, tp.y_m, th), (0, 0, tp.yaw_rad)) @ flip
             self._T_rack_tool0.append(T_rack_tool)
             col = pb.createCollisionShape(pb.GEOM_MESH, fileName=solid_obj, flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
                                           physicsClientId=cid)
             vis = pb.createVisualShape(pb.GEOM_MESH, fileName=body_obj, rgbaColor=c["flange"], physicsClientId=cid)
-            hv = [pb.createVisualShape(pb.GEOM_MESH, fileName=f, rgbaColor=c["hole"], physicsClientId=cid)
-                  for f in hole_objs]
-            T_w = T_WORLD_BASE @ self.T_base_rack @ T_rack_tool
-            pos_w, quat_w = _pq(T_w)
-            bid = pb.createMultiBody(
-                0.0, col, vis, basePosition=pos_w, baseOrientation=quat_w,
-                linkMasses=[0.0] * k, linkCollisionShapeIndices=[-1] * k, linkVisualShapeIndices=hv,
-                linkPositions=[[0, 0, 0]] * k, linkOrientations=[[0, 0, 0, 1]] * k,
-                linkInertialFramePositions=[[0, 0, 0]] * k, linkInertialFrameOrientations=[[0, 0, 0, 1]] * k,
-                linkParentIndices=[0] * k, linkJointTypes=[pb.JOINT_FIXED] * k, linkJointAxis=[[0, 0, 1]] * k,
-                physicsClientId=cid)
+            pos_w, quat_w = _pq(T_WORLD_BASE @ self.T_base_rack @ T_rack_tool)
+            bid = pb.createMultiBody(0.0, col, vis, basePosition=pos_w, baseOrientation=quat_w,
+                                     useMaximalCoordinates=True, physicsClientId=cid)
             self.tool_ids.append(bid)
             self._labels[(bid, -1)] = ("flange", f"tool_flange{i}")
-            for j in range(k):
-                self._labels[(bid, j)] = ("hole", f"hole{i}_{j}")
+            holes = []
+            for j, f in enumerate(hole_objs):
+                hv = pb.createVisualShape(pb.GEOM_MESH, fileName=f, rgbaColor=c["hole"], physicsClientId=cid)
+                hid = pb.createMultiBody(0.0, -1, hv, basePosition=pos_w, baseOrientation=quat_w,
+                                         useMaximalCoordinates=True, physicsClientId=cid)
+                holes.append(hid)
+                self._labels[(hid, -1)] = ("hole", f"hole{i}_{j}")
+            self._hole_ids.append(holes)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -828,7 +824,8 @@ class SimWorld:
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
                 raise LimitViolation("set_tool_pose: need a finite 4x4 matrix")
             pos, quat = _pq(T_WORLD_BASE @ T)
-            pb.resetBasePositionAndOrientation(self.tool_ids[index], pos, quat, physicsClientId=self.cid)
+            for bid in (self.tool_ids[index], *self._hole_ids[index]):
+                pb.resetBasePositionAndOrientation(bid, pos, quat, physicsClientId=self.cid)
 
     def object_poses_b(self) -> dict[str, np.ndarray]:
         """Ground-truth poses in base (4x4): ``rack`` (top-face centre), ``tool_flange<i>`` (tool flange

@@ -347,6 +347,62 @@ def test_reset_restores_arm_and_tools(w):
     assert np.max(np.abs(arm.read().q_rad - home)) < 1e-4
 
 
+def test_a_moved_tool_flange_takes_its_holes_along_in_the_camera(world):
+    """Each hole is a visual body of its own (its own segmentation instance): set_tool_pose
+    moves it with its flange."""
+    world.reset()
+    cam = world.devices().camera
+    if cam.lifecycle is Lifecycle.UNCONFIGURED:
+        cam.configure()
+
+    def centres():
+        _, boxes = cam.read_labelled()
+        return {b.name: np.array([(b.x0 + b.x1) / 2, (b.y0 + b.y1) / 2]) for b in boxes}
+
+    before = centres()
+    T = world.object_poses_b()["tool_flange0"].copy()
+    T[:3, 3] += [0.0, 0.03, 0.0]
+    world.set_tool_pose(0, T)
+    after = centres()
+    world.reset()
+    shift = after["tool_flange0"] - before["tool_flange0"]
+    assert np.linalg.norm(shift) > 5.0  # pixels
+    holes = [k for k in before if k.startswith("hole0_") and k in after]
+    assert holes
+    for k in holes:
+        assert np.linalg.norm((after[k] - before[k]) - shift) < 3.0, k
+    for k in ("tool_flange1", "hole1_0"):
+        assert np.linalg.norm(after[k] - before[k]) < 0.5, k  # the others stay
+
+
+def test_the_floor_stops_the_tool(w):
+    """The floor (a static slab whose top face is z = floor_height_m) holds the pegs up when
+    the arm presses them down on it, away from the rack."""
+    arm = w.devices().arm
+    kin = w.kinematics
+    q = arm.read().q_rad
+    T = kin.fk(q, "peg0")
+    T[:3, 3] = (0.2, -0.6, 0.03)
+    arm.move_pose(Pose.from_matrix(T, "base", "peg0"), 0.3, 1.0)
+    for _ in range(6000):
+        w.step(1)
+        if arm.motion_done:
+            break
+    assert arm.motion_done
+    f0 = w.ft_raw_ft()[:3]  # the payload's weight, nothing touching
+    T[2, 3] = -0.01  # 1 cm into the floor
+    arm.move_pose(Pose.from_matrix(T, "base", "peg0"), 0.01, 0.5)
+    z_min = np.inf
+    for _ in range(5000):
+        w.step(1)
+        z_min = min(z_min, kin.fk(arm.read().q_rad, "peg0")[2, 3])
+        if arm.motion_done or arm.read().safety_mode is not SafetyMode.NORMAL:
+            break
+    tips = [kin.fk(arm.read().q_rad, f"peg{j}")[2, 3] for j in range(kin.n_pegs)]
+    assert z_min > -0.002 and min(tips) > -0.002  # the pegs rest on it
+    assert np.linalg.norm(w.ft_raw_ft()[:3] - f0) > 20.0  # and the sensor feels the floor push back
+
+
 def test_arm_commands_from_another_thread_while_stepping(w):
     arm = w.devices().arm
     q0 = arm.read().q_rad
