@@ -1,5 +1,7 @@
 """Cost of one control tick (ADMITTANCE mode): wrench processing + safety + admittance + IK +
-ruckig (v/a/j-limited stream following), through ControlPipeline.tick, plus each stage alone.
+ruckig (v/a/j-limited stream following), through ControlPipeline.tick, plus each stage alone;
+then POSITION mode's straight-line move (``move_pose``): the check when a line is commanded
+(0.01 to 0.6 m long), and a tick on the line.
 
     .venv/bin/python bench/bench_control_tick.py [--ticks 5000]
 
@@ -99,6 +101,40 @@ def main() -> None:
             stage[name][k] = v / 1e3
     for name, v in stage.items():
         _stats("  " + name, v)
+    _linear(kin)
+
+
+def _linear(kin: UR10Kinematics) -> None:
+    """POSITION mode's linear move: the check's cost by line length, then the tick on a line."""
+    pipe = ControlPipeline(PipelineConfig(), kin)
+    st = ArmState(0.0, Q0, np.zeros(6), Pose.identity())
+    w0 = Wrench(0.0, np.zeros(3), np.zeros(3))
+    pipe.tick(st, w0, 0.0)
+    T0 = kin.fk(Q0, "tool0")
+    print("straight-line move (move_pose), tool0 from the same start, 0.25 m/s, 1.2 m/s^2:")
+    for d in (0.01, 0.05, 0.25, 0.6):
+        T1 = T0.copy()
+        T1[0, 3] += d
+        us = np.empty(30)
+        for i in range(len(us)):
+            a = time.perf_counter_ns()
+            pipe.move_linear(T1, "tool0", 0.25, 1.2)
+            us[i] = (time.perf_counter_ns() - a) / 1e3
+        _stats(f"  move_linear check, {d:g} m", us)
+    q, dq = Q0.copy(), np.zeros(6)
+    T1 = T0.copy()
+    T1[:3, 3] += (0.3, -0.2, 0.1)
+    pipe.move_linear(T1, "tool0", 0.25, 1.2)
+    us = []
+    k = 0
+    while pipe.moving_linear:
+        st = ArmState(k * DT, q, dq, Pose.identity())
+        a = time.perf_counter_ns()
+        out = pipe.tick(st, w0, k * DT)
+        us.append((time.perf_counter_ns() - a) / 1e3)
+        q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
+        k += 1
+    _stats("  ControlPipeline.tick on a 0.37 m line", np.asarray(us))
 
 
 if __name__ == "__main__":

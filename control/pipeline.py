@@ -53,12 +53,9 @@ from pdlor.control.smoothing import JointSmoother, SmootherConfig
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
 from pdlor.errors import ConfigError, LifecycleError, LimitViolation, SafetyStop
 from pdlor.geometry import (
-    matrix_to_quat,
     matrix_to_rotvec,
-    quat_to_matrix,
     rotation_angle_rad,
     rotvec_to_matrix,
-    slerp_quat,
 )
 
 
@@ -176,9 +173,10 @@ def _step_toward(T_from: np.ndarray, T_to: np.ndarray, max_m: float, max_rad: fl
     return out
 
 
-LINEAR_CHECK_POINTS_MAX = 50
-"""At most this many points of a straight-line move are checked before it starts (about 50 us
-of IK each: the check runs in the control loop's thread)."""
+LINEAR_CHECK_POINTS_MAX = 30
+"""At most this many points of a straight-line move are checked before it starts (~60 us each,
+in the control loop's thread: a long line's check costs ~2 ms there once; each tick's IK checks
+the rest on the way)."""
 LINEAR_ACCEL_RAMP_S = 0.02
 """A straight-line move's acceleration ramps up and down in this time (its jerk limit is the
 acceleration over it)."""
@@ -186,20 +184,24 @@ LINEAR_JOINT_SPEED_FRACTION = 0.8
 """A straight-line move is slowed down where a joint would need more than this fraction of its
 speed or acceleration limit, so that ruckig can follow the line."""
 LINEAR_MAX_JUMP_RAD = 0.25
-"""Between two checked points of a straight-line move no joint may turn further than this (a
-branch flip or a singularity on the way)."""
+"""Between two checked points of a straight-line move no joint's step may differ from the
+step before it by more than this (the first step: from the start), rad: a branch flip or a
+singularity on the way."""
 
 
 class _LinearPath:
     """A straight line of frame ``frame`` from ``T0`` to ``T1`` (base): position interpolated,
-    orientation slerped, one path parameter s in [0, 1] on a jerk-limited rest-to-rest profile
+    orientation turned about one axis (slerp), one path parameter s in [0, 1] on a jerk-limited rest-to-rest profile
     (ruckig, 1 DoF, computed once): its acceleration ramps in :data:`LINEAR_ACCEL_RAMP_S`, so
     the joint stream ruckig follows has no acceleration steps (a trapezoid's make the follower
     overshoot the speed). Time advances one control period per tick."""
 
     def __init__(self, T0: np.ndarray, T1: np.ndarray, frame: str) -> None:
         self.T0, self.T1, self.frame = T0, T1, frame
-        self.q0_r, self.q1_r = matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3])
+        self._p0, self._dp = T0[:3, 3].copy(), T1[:3, 3] - T0[:3, 3]
+        self._R0 = T0[:3, :3].copy()
+        self._rv = _fast.matrix_to_rotvec(T0[:3, :3].T @ T1[:3, :3])  # the turn, in T0's axes
+        self._turns = bool(np.any(self._rv != 0.0))
         self.t = 0.0
         self.T = 0.0
         self._traj: Trajectory | None = None
@@ -215,9 +217,11 @@ class _LinearPath:
         self._traj, self.T = traj, float(traj.duration)
 
     def pose_at(self, s: float) -> np.ndarray:
+        """The pose at path parameter ``s``: the position interpolated, the orientation turned
+        by ``s`` of the turn about its fixed axis (the geodesic, as a slerp)."""
         out = np.eye(4)
-        out[:3, 3] = (1.0 - s) * self.T0[:3, 3] + s * self.T1[:3, 3]
-        out[:3, :3] = quat_to_matrix(slerp_quat(self.q0_r, self.q1_r, s))
+        out[:3, 3] = self._p0 + s * self._dp
+        out[:3, :3] = self._R0 @ _fast.rotvec_to_matrix(s * self._rv) if self._turns else self._R0
         return out
 
     def advance(self, dt: float) -> tuple[np.ndarray, bool]:
@@ -269,6 +273,9 @@ class ControlPipeline:
         # a linear move's joints are taken as they are (finite differences within the limits):
         # a tighter IK keeps its solver noise out of the acceleration and jerk
         self._path_ik_kw = {"tol_m": 1e-9, "tol_rad": 1e-8, "max_iter": c.ik_max_iter}
+        # its check before it starts runs in the control loop's thread: reachability, limits
+        # and joint rates need no more than 0.1 mm
+        self._check_ik_kw = {"tol_m": 1e-4, "tol_rad": 1e-3, "max_iter": c.ik_max_iter}
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -395,16 +402,24 @@ class ControlPipeline:
         steps = []  # joint steps between consecutive checked points
         for k in range(1, n + 1):
             s = k / n
-            r = self.kin.ik(path.pose_at(s), q_k, frame, **self._ik_kw)
+            r = self.kin.ik(path.pose_at(s), q_k, frame, **self._check_ik_kw)
             if not r.success:
                 raise LimitViolation(f"linear move unreachable at {100 * s:.0f}% of the path ({r.message})")
-            if float(np.max(np.abs(r.q_rad - q_k))) > LINEAR_MAX_JUMP_RAD:
+            step = r.q_rad - q_k
+            # a branch flip or a singularity: the joints' step changes abruptly between points
+            turn = step if not steps else step - steps[-1]
+            if float(np.max(np.abs(turn))) > LINEAR_MAX_JUMP_RAD:
                 raise LimitViolation(f"linear move passes a singularity or a joint flip at {100 * s:.0f}% of the path")
             why = self.safety.joint_command_violation(r.q_rad, None, None)
             if why is not None:
                 raise LimitViolation(f"linear move at {100 * s:.0f}% of the path: {why}")
-            steps.append(r.q_rad - q_k)
+            steps.append(step)
             q_k = r.q_rad
+        # the goal's joints to the per-tick IK's tolerance (the check's are within 0.1 mm)
+        r = self.kin.ik(T1, q_k, frame, **self._path_ik_kw)
+        if not r.success:
+            raise LimitViolation(f"linear move: the goal's IK does not converge ({r.message})")
+        q_k = r.q_rad
         # Timing: one path parameter s in [0, 1] on a rest-to-rest profile whose peak ds/dt
         # and d2s/dt2 keep the line within speed_m_s / accel_m_s2, the rotation within its
         # limits and every joint within LINEAR_JOINT_SPEED_FRACTION of its speed limit (a

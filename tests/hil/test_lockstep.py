@@ -210,10 +210,12 @@ def test_force_trip_in_contact_reset_recovery_retreat_normal(daemon_factory) -> 
         c.step(1, m.MovePose(p, speed_m_s=0.1))
         _step_until(c, lambda r: abs(r.arm.tcp_pose_b[2] - 0.19) < 1e-4 and np.max(np.abs(r.arm.dq_rad_s)) < 1e-3,
                     n=50, max_ticks=5000)
-        # then down onto it at 2 cm/s: the stop comes with the drives' targets in the face, so
-        # the force persists after it
+        # then down onto it at 1.5 cm/s: the stop comes with the drives' targets in the face, so
+        # the force persists after it (~220 N). The face is PyBullet's coarse mesh contact, whose
+        # force jitters by tens of newtons at that load: 1.2-1.8 cm/s all pass here, while one
+        # unlucky spike in the first tick of the retreat re-trips the recovery at 2 cm/s.
         p[2] = 0.17
-        c.step(1, m.MovePose(p, speed_m_s=0.02))
+        c.step(1, m.MovePose(p, speed_m_s=0.015))
         r = _step_until(c, lambda r: r.safety.latched)
         assert r.safety.rule == m.SafetyRule.FORCE_LIMIT and "force" in r.safety.reason
         assert r.arm.protective_stop and r.arm.safety_mode == 3  # UR PROTECTIVE_STOP
