@@ -29,7 +29,9 @@ build() {  # revision, label: prints the folder to put on PYTHONPATH
 }
 SITE_A=$(build "$REV_A" A)
 SITE_B=$(build "$REV_B" B)
-echo "A = $REV_A, B = $REV_B (WORK = the working tree on $(git rev-parse --short HEAD)); $(nproc) CPUs, $(date -u)" | tee "$OUT/host.log"
+work=""
+if [ "$REV_A" = "WORK" ] || [ "$REV_B" = "WORK" ]; then work=" (WORK = the working tree on $(git rev-parse --short HEAD))"; fi
+echo "A = $REV_A, B = $REV_B$work; $(nproc) CPUs, $(date -u)" | tee "$OUT/host.log"
 for i in $(seq 1 "$RUNS"); do
   for label in A B; do
     site=SITE_$label
