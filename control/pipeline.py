@@ -25,10 +25,12 @@ face of the end flange, whose origin is the centre of the peg pattern; ``"peg0"`
 controllers is the external wrench at that frame's origin, base-aligned by default
 (``wrench.output_axes`` and ``admittance.offset_axes`` must agree).
 
-Switching modes, recovering from the watchdog and resetting a stop never make the command
-jump: the new reference is the pose of the current *command* (ruckig's state), the
-controller's offset starts at zero, and ruckig continues from its own position, velocity
-and acceleration. On a protective stop or an expired watchdog the output is ruckig's braking
+Switching modes and recovering from the watchdog never make the command jump: the new
+reference is the pose of the current *command* (ruckig's state), the controller's offset
+starts at zero, and ruckig continues from its own position, velocity and acceleration. A
+reset of a protective stop restarts ruckig at rest from what the arm's drives hold
+(``target_q``, else the measured joints): an arm with its own protective stop halted by itself,
+away from where our braking ended. On a protective stop or an expired watchdog the output is ruckig's braking
 cycle (velocity interface, zero target speed), never the controller's; on an IK failure the
 last good joint target is held and ``ik_ok`` is False.
 """
@@ -602,12 +604,15 @@ class ControlPipeline:
             q, dq = self.smoother.stop_update()
             return self._out(q, dq, verdict, None, True, f"stopping: {verdict.reason}", w_ctrl)
         if self._stopping:
-            if verdict.recovery and state_ok:
-                # Released into RECOVERY (in contact, or beyond a limit): restart ruckig, at rest,
-                # from what the arm's drives hold now (UR target_q; the measured q without it),
-                # not from our braked command: when a contact stopped the arm that command lies
-                # inside the obstacle, and sending it (or the measured, load-sagged q) would press
-                # harder. A joint target given since the reset is kept.
+            if (verdict.recovery or not self._keep_goal) and state_ok:
+                # Released from a protective stop (into NORMAL or RECOVERY): restart ruckig, at
+                # rest, from what the arm's drives hold now (UR target_q; the measured q without
+                # it), not from our braked command. An arm with its own protective stop (a UR)
+                # halted by itself and never ran our braking, which ends elsewhere: sending it
+                # would make the arm jump there, and when a contact stopped the arm it lies inside
+                # the obstacle (as would the measured, load-sagged q: it would press harder). After
+                # a watchdog stop the arm ran our braking, so ruckig goes on from it. A joint
+                # target given since the reset is kept.
                 q_hold = getattr(arm_state, "target_q_rad", None)
                 q_hold = None if q_hold is None else np.asarray(q_hold, dtype=np.float64)
                 if q_hold is None or q_hold.shape != (6,) or not all_finite(q_hold):

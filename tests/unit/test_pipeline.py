@@ -11,7 +11,7 @@ import pytest
 
 from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig
 from pdlor.control.safety import SafetyConfig
-from pdlor.drivers.base import ArmState, Wrench
+from pdlor.drivers.base import ArmState, SafetyMode, Wrench
 from pdlor.errors import LifecycleError, LimitViolation, SafetyStop
 from pdlor.geometry import Pose
 
@@ -322,3 +322,45 @@ def test_example_config_loads_and_typos_are_rejected(ur10, tmp_path) -> None:
     bad.write_text("[control.admittance]\nk_maxx = [1.0]\n")
     with pytest.raises(ConfigError, match="k_maxx"):
         load_toml(PipelineConfig, bad, "control")
+
+
+def test_reset_after_a_protective_stop_restarts_from_where_the_arm_holds_not_from_our_braking(ur10) -> None:
+    """An arm with its own protective stop (a UR) halts by itself: the pipeline's braking
+    command is not executed and ends elsewhere. A reset whose cause is gone (NORMAL) must
+    restart from what the arm's drives hold (``target_q``), or the first command after it
+    jumps there: into the obstacle after a contact stop, a lurch in free space."""
+    pipe = ControlPipeline(PipelineConfig(), ur10)
+    q = Q0.copy()
+    t = 0.0
+    free = Wrench(t, np.zeros(3), np.zeros(3))
+    pipe.tick(ArmState(t, q, np.zeros(6), Pose.identity()), free, t)
+    goal = Q0 + np.array([0.6, 0, 0, 0, 0, 0])
+    pipe.set_joint_target(goal)
+    dq = np.zeros(6)
+    for _ in range(150):  # under way at speed, the arm following the command
+        t += DT
+        out = pipe.tick(ArmState(t, q, dq, Pose.identity()), free, t)
+        q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
+    assert np.max(np.abs(dq)) > 1.0
+    # a contact: the force limit trips; the arm stops on its own within 2 ticks, where it is
+    q_arm = q.copy()
+    push = _ft_reading_for_force_at_flange(ur10, q, np.array([0.0, 0.0, 150.0]))
+    outs = []
+    for _ in range(100):
+        t += DT
+        st = ArmState(t, q_arm, np.zeros(6), Pose.identity(), safety_mode=SafetyMode.PROTECTIVE_STOP,
+                      target_q_rad=q_arm.copy())
+        outs.append(pipe.tick(st, push, t))
+    assert outs[0].verdict.protective_stop
+    assert np.max(np.abs(pipe.smoother.position - q_arm)) > 0.01  # our braking went on further
+    # the contact is gone (the arm's own stop unlocked, as the daemon does first), the stop is
+    # reset: NORMAL
+    st = ArmState(t, q_arm, np.zeros(6), Pose.identity(), target_q_rad=q_arm.copy())
+    t += DT
+    assert pipe.tick(st, free, t).verdict.protective_stop  # still latched until the reset
+    assert pipe.reset_safety() is True and not pipe.safety.recovery
+    for _ in range(5):
+        t += DT
+        out = pipe.tick(st, free, t)
+        assert out.status == "ok"
+        assert np.allclose(out.q_cmd_rad, q_arm, atol=1e-9) and np.allclose(out.dq_cmd_rad_s, 0.0)
