@@ -670,9 +670,11 @@ class ControlLoop:
         if reset is not None:
             self._reset_requested = None
             latched = self._finish_reset(reset, now)
-            # Into RECOVERY: this tick's output is the braking cycle's command, which may lie in
-            # the obstacle; send nothing, the next tick restarts from the measured arm.
-            hold = self.pipe.safety.recovery
+            # Released (into NORMAL or RECOVERY): this tick's output, computed while latched, is
+            # the braking cycle's command, which an arm with its own stop never ran and which
+            # may lie in the obstacle; send nothing, the next tick restarts from what the arm
+            # holds.
+            hold = verdict.protective_stop
         self._was_latched = latched
         recovery = self.pipe.safety.recovery
         if self._was_recovery and not recovery and not latched:

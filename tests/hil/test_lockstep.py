@@ -324,3 +324,36 @@ def test_move_pose_and_move_joint_keep_their_speeds_through_the_daemon(daemon_fa
         v = np.abs(np.diff(Q, axis=0)) / 0.004
         assert 0.24 < np.max(v[:, 0]) < 0.26  # the leading joint cruises at 0.25 rad/s
         assert np.allclose(Q[-1], q0 + np.array([0.4, -0.2, 0.1, 0.0, 0.0, 0.3]), atol=2e-3)
+
+
+@pytest.mark.slow
+def test_a_reset_after_a_contact_stop_holds_the_arm_where_it_stopped(daemon_factory) -> None:
+    """A gentle press trips the force limit and the simulated UR halts by itself; once the
+    force has fallen under the limit a reset gives NORMAL and the arm stays put: the daemon does
+    not send the pipeline's braked command (which went on deeper into the face)."""
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_gentle")
+    with d.client() as c:
+        r = c.step(5)
+        p = r.arm.tcp_pose_b.copy()
+        p[2] = 0.19  # over the flat face between the holes (see the recovery test above)
+        p[3:7] = matrix_to_quat(quat_to_matrix(p[3:7]) @ rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 3])))
+        c.step(1, m.MovePose(p, speed_m_s=0.1))
+        _step_until(c, lambda r: abs(r.arm.tcp_pose_b[2] - 0.19) < 1e-4 and np.max(np.abs(r.arm.dq_rad_s)) < 1e-3,
+                    n=50, max_ticks=5000)
+        p[2] = 0.17
+        c.step(1, m.MovePose(p, speed_m_s=0.005))
+        r = _step_until(c, lambda r: r.safety.latched)
+        assert r.safety.rule == m.SafetyRule.FORCE_LIMIT
+        r = c.step(200)
+        f_stop = float(np.linalg.norm(r.wrench.wrench_ft[:3]))
+        assert f_stop < 100.0, "the stop left the pegs resting on the face"
+        pose_stop = r.arm.tcp_pose_b.copy()
+        r = c.step(1, m.ResetProtectiveStop())
+        assert not r.safety.latched and r.arm.safety_mode == 1  # NORMAL: the cause is gone
+        forces = []
+        for _ in range(20):
+            r = c.step(5)
+            forces.append(float(np.linalg.norm(r.wrench.wrench_ft[:3])))
+        assert r.arm.safety_mode == 1 and not r.safety.latched
+        assert max(forces) < f_stop + 10.0  # not pressed back into the face
+        np.testing.assert_allclose(r.arm.tcp_pose_b[:3], pose_stop[:3], atol=1e-4)
