@@ -392,6 +392,9 @@ class ControlPipeline:
         T1 = np.asarray(T_base_goal, dtype=np.float64)
         if T1.shape != (4, 4) or not all_finite(T1.ravel()):
             raise LimitViolation("linear move: the goal must be a finite 4x4 matrix")
+        names = getattr(self.kin, "frame_names", None)
+        if frame in ("base", "camera_color_optical") or (names is not None and frame not in names):
+            raise LimitViolation(f"linear move: cannot move frame {frame!r} (an arm frame: tool0, flange, peg0...)")
         c = self.cfg
         q = self.smoother.position
         T0 = self.kin.fk(q, frame)

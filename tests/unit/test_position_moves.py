@@ -195,9 +195,22 @@ def test_an_unreachable_or_outside_line_is_refused_before_anything_moves(ur10) -
     assert not pipe.moving_linear and pipe.smoother.goal_limits == (0.5, None)
     loop.run(1500)
     assert np.allclose(loop.q, goal, atol=1e-9)
+    for frame in ("camera_color_optical", "base", "nope"):
+        with pytest.raises(LimitViolation, match="cannot move frame"):
+            pipe.move_linear(T0, frame, 0.1, 1.0)
     pipe.select(ControlMode.ADMITTANCE)
     with pytest.raises(LifecycleError):
         pipe.move_linear(T0, "tool0", 0.1, 1.0)
+
+
+def test_a_linear_move_to_where_the_frame_already_is_holds_still(pipe, ur10) -> None:
+    loop = Loop(pipe)
+    loop.tick()
+    q_goal = pipe.move_linear(ur10.fk(Q0, "flange"), "flange", 0.1, 1.0)
+    assert np.allclose(q_goal, Q0, atol=1e-7)
+    outs = loop.run(20)
+    assert all(o.status == "ok" for o in outs) and not pipe.moving_linear
+    assert np.allclose(loop.q, Q0, atol=1e-7) and np.allclose(loop.dq, 0.0, atol=1e-6)
 
 
 def test_a_protective_stop_ends_a_linear_move_and_a_reset_does_not_resume_it(pipe, ur10) -> None:
