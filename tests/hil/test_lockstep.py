@@ -194,6 +194,31 @@ def _step_until(c, pred, n: int = 10, max_ticks: int = 3000):  # noqa: ANN001, A
     raise AssertionError(f"condition not reached in {max_ticks} ticks; last safety: {r.safety}")
 
 
+def _above_the_flat_face(c) -> np.ndarray:  # noqa: ANN001
+    """Move tool0 to 0.19 m, just above the middle tool flange, turned 60 degrees about its
+    axis (at home the pegs stand over the holes; turned, they land on the flat face between
+    them), and wait there at rest; returns that pose [xyz, quat_xyzw]."""
+    r = c.step(5)
+    p = r.arm.tcp_pose_b.copy()
+    p[2] = 0.19
+    p[3:7] = matrix_to_quat(quat_to_matrix(p[3:7]) @ rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 3])))
+    c.step(1, m.MovePose(p, speed_m_s=0.1))
+    _step_until(c, lambda r: abs(r.arm.tcp_pose_b[2] - 0.19) < 1e-4 and np.max(np.abs(r.arm.dq_rad_s)) < 1e-3,
+                n=50, max_ticks=5000)
+    return p
+
+
+def _press_the_face_until_the_stop(c, speed_m_s: float):  # noqa: ANN001, ANN202
+    """From above the flat face, move_pose 2 cm down into it at ``speed_m_s`` until the force
+    limit trips; returns that step's reply."""
+    p = _above_the_flat_face(c)
+    p[2] = 0.17
+    c.step(1, m.MovePose(p, speed_m_s=speed_m_s))
+    r = _step_until(c, lambda r: r.safety.latched)
+    assert r.safety.rule == m.SafetyRule.FORCE_LIMIT
+    return r
+
+
 @pytest.mark.slow
 def test_force_trip_in_contact_reset_recovery_retreat_normal(daemon_factory) -> None:
     """Pegs pressed into a tool flange trip the force limit; a reset while the force persists
@@ -201,23 +226,12 @@ def test_force_trip_in_contact_reset_recovery_retreat_normal(daemon_factory) -> 
     is refused, a retreat is accepted, runs slowly, and leaving the violation gives NORMAL."""
     d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_force")
     with d.client() as c:
-        r = c.step(5)
-        p = r.arm.tcp_pose_b.copy()
-        # tool0 just above the middle tool flange, turned 60 degrees about its axis: at home the
-        # pegs stand over the holes; turned, they land on the flat face between them
-        p[2] = 0.19
-        p[3:7] = matrix_to_quat(quat_to_matrix(p[3:7]) @ rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 3])))
-        c.step(1, m.MovePose(p, speed_m_s=0.1))
-        _step_until(c, lambda r: abs(r.arm.tcp_pose_b[2] - 0.19) < 1e-4 and np.max(np.abs(r.arm.dq_rad_s)) < 1e-3,
-                    n=50, max_ticks=5000)
-        # then down onto it at 1.5 cm/s: the stop comes with the drives' targets in the face, so
+        # Down onto the face at 1.5 cm/s: the stop comes with the drives' targets in the face, so
         # the force persists after it (~220 N). The face is PyBullet's coarse mesh contact, whose
         # force jitters by tens of newtons at that load: 1.2-1.8 cm/s all pass here, while one
         # unlucky spike in the first tick of the retreat re-trips the recovery at 2 cm/s.
-        p[2] = 0.17
-        c.step(1, m.MovePose(p, speed_m_s=0.015))
-        r = _step_until(c, lambda r: r.safety.latched)
-        assert r.safety.rule == m.SafetyRule.FORCE_LIMIT and "force" in r.safety.reason
+        r = _press_the_face_until_the_stop(c, 0.015)
+        assert "force" in r.safety.reason
         assert r.arm.protective_stop and r.arm.safety_mode == 3  # UR PROTECTIVE_STOP
         time.sleep(0.2)
         ev = [e for e in c.safety_events() if e.rule == m.SafetyRule.FORCE_LIMIT]
@@ -333,17 +347,7 @@ def test_a_reset_after_a_contact_stop_holds_the_arm_where_it_stopped(daemon_fact
     not send the pipeline's braked command (which went on deeper into the face)."""
     d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_gentle")
     with d.client() as c:
-        r = c.step(5)
-        p = r.arm.tcp_pose_b.copy()
-        p[2] = 0.19  # over the flat face between the holes (see the recovery test above)
-        p[3:7] = matrix_to_quat(quat_to_matrix(p[3:7]) @ rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 3])))
-        c.step(1, m.MovePose(p, speed_m_s=0.1))
-        _step_until(c, lambda r: abs(r.arm.tcp_pose_b[2] - 0.19) < 1e-4 and np.max(np.abs(r.arm.dq_rad_s)) < 1e-3,
-                    n=50, max_ticks=5000)
-        p[2] = 0.17
-        c.step(1, m.MovePose(p, speed_m_s=0.005))
-        r = _step_until(c, lambda r: r.safety.latched)
-        assert r.safety.rule == m.SafetyRule.FORCE_LIMIT
+        _press_the_face_until_the_stop(c, 0.005)
         r = c.step(200)
         f_stop = float(np.linalg.norm(r.wrench.wrench_ft[:3]))
         assert f_stop < 100.0, "the stop left the pegs resting on the face"

@@ -19,27 +19,6 @@ Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
 DT = 0.002
 
 
-class Loop:
-    """Drives a pipeline tick by tick; the arm follows the command exactly."""
-
-    def __init__(self, pipe: ControlPipeline, q0: np.ndarray = Q0) -> None:
-        self.pipe = pipe
-        self.q = q0.copy()
-        self.dq = np.zeros(6)
-        self.t = 0.0
-        self.outs = []
-
-    def tick(self, wrench_ft=None):
-        st = ArmState(self.t, self.q.copy(), self.dq.copy(), Pose.identity())
-        w = Wrench(self.t, np.zeros(3), np.zeros(3)) if wrench_ft is None else Wrench.from_array(self.t, wrench_ft)
-        out = self.pipe.tick(st, w, self.t)
-        if out.q_cmd_rad is not None:
-            self.q, self.dq = out.q_cmd_rad, out.dq_cmd_rad_s
-        self.outs.append(out)
-        self.t += DT
-        return out
-
-
 @pytest.fixture
 def pipe(ur10) -> ControlPipeline:
     return ControlPipeline(PipelineConfig(), ur10)
@@ -54,8 +33,8 @@ def _ft_reading_for_force_at_flange(ur10, q, f_b):
     return np.concatenate([R.T @ f_b, R.T @ np.cross(r_b, f_b)])
 
 
-def test_admittance_complies_along_the_applied_force(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_admittance_complies_along_the_applied_force(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
     p0 = ur10.fk(Q0, "flange")[:3, 3]
@@ -80,8 +59,8 @@ def _assert_continuous(outs, v_max, a_max, j_max=None) -> None:
         assert np.all(np.abs(np.diff(q, 3, axis=0)) <= j_max * DT**3 * (1 + 1e-6))
 
 
-def test_mode_switches_do_not_jump(pipe) -> None:
-    loop = Loop(pipe)
+def test_mode_switches_do_not_jump(pipe, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.set_joint_target(Q0 + np.array([0.3, -0.2, 0.2, 0.1, 0.3, -0.3]), now_s=0.0)
     for _ in range(150):  # mid-motion
@@ -101,13 +80,13 @@ def test_mode_switches_do_not_jump(pipe) -> None:
                        np.asarray(cfg.j_max_rad_s3))
 
 
-def test_admittance_stream_is_smoothed_within_v_a_j_limits_with_small_lag(pipe, ur10) -> None:
+def test_admittance_stream_is_smoothed_within_v_a_j_limits_with_small_lag(pipe, ur10, track) -> None:
     """IK -> ruckig -> servo in ADMITTANCE mode under a varying contact wrench: a 1 Hz
     10 N / 0.3 N*m sinusoid (~4 mm, smooth), then a 35 N force step (the admittance's
     acceleration steps: the stream's jerk is unbounded). The commanded joint stream stays
     within the smoother's v/a/j limits throughout; it lags the IK target by micro-radians on
     the smooth part and by a few mrad, briefly, after the step."""
-    loop = Loop(pipe)
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
     d = np.array([0.6, -0.5, 0.62]) / np.linalg.norm([0.6, -0.5, 0.62])
@@ -141,8 +120,8 @@ def test_admittance_stream_is_smoothed_within_v_a_j_limits_with_small_lag(pipe, 
     assert lag[n_sine + 100:].max() < 0.1e-3
 
 
-def test_watchdog_brakes_to_zero_speed_within_150_ms_of_last_command(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_watchdog_brakes_to_zero_speed_within_150_ms_of_last_command(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
     pipe.set_pose_offset(np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), now_s=loop.t)  # reference moves at 5 cm/s
@@ -169,9 +148,9 @@ def test_watchdog_brakes_to_zero_speed_within_150_ms_of_last_command(pipe, ur10)
     assert np.abs(out.q_cmd_rad - q_stop).max() < 1e-4
 
 
-def test_force_over_limit_latches_stop_and_never_outputs_controller(ur10) -> None:
+def test_force_over_limit_latches_stop_and_never_outputs_controller(ur10, track) -> None:
     pipe = ControlPipeline(PipelineConfig(safety=SafetyConfig(recovery_enabled=False)), ur10)  # plain latch
-    loop = Loop(pipe)
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
     push = _ft_reading_for_force_at_flange(ur10, Q0, np.array([0.0, 0.0, 150.0]))
@@ -190,8 +169,8 @@ def test_force_over_limit_latches_stop_and_never_outputs_controller(ur10) -> Non
     assert out.status == "ok" and np.allclose(out.q_cmd_rad, q_hold, atol=1e-9)
 
 
-def test_reset_in_contact_enters_recovery_backs_away_slowly_and_returns_to_normal(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_reset_in_contact_enters_recovery_backs_away_slowly_and_returns_to_normal(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     z0 = ur10.fk(Q0, "ft_sensor")[2, 3]
 
@@ -226,8 +205,8 @@ def test_reset_in_contact_enters_recovery_backs_away_slowly_and_returns_to_norma
     np.testing.assert_allclose(loop.q, up, atol=1e-6)
 
 
-def test_force_rising_during_recovery_trips_again_and_cartesian_commands_wait(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_force_rising_during_recovery_trips_again_and_cartesian_commands_wait(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
 
@@ -247,12 +226,12 @@ def test_force_rising_during_recovery_trips_again_and_cartesian_commands_wait(pi
     assert pipe.safety.latched and not pipe.safety.recovery
 
 
-def test_ik_failure_holds_last_good_target(ur10) -> None:
+def test_ik_failure_holds_last_good_target(ur10, track) -> None:
     cfg = PipelineConfig(safety=SafetyConfig(workspace_min_b_m=(-3, -3, -3), workspace_max_b_m=(3, 3, 3)),
                          reference_speed_m_s=1.0)
     pipe = ControlPipeline(dataclasses.replace(cfg, admittance=dataclasses.replace(cfg.admittance, max_offset_m=2.0)),
                            ur10)
-    loop = Loop(pipe)
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
     T = pipe.controller.reference
@@ -276,8 +255,8 @@ def test_ik_failure_holds_last_good_target(ur10) -> None:
     assert np.all(np.isfinite(out.q_cmd_rad))
 
 
-def test_bad_commands_raise_and_are_not_applied(pipe) -> None:
-    loop = Loop(pipe)
+def test_bad_commands_raise_and_are_not_applied(pipe, track) -> None:
+    loop = track(pipe)
     loop.tick()
     with pytest.raises(LifecycleError):
         pipe.set_target_pose(np.eye(4))
@@ -297,8 +276,8 @@ def test_bad_commands_raise_and_are_not_applied(pipe) -> None:
     assert np.allclose(loop.tick().stiffness, pipe.cfg.admittance.k_max)
 
 
-def test_nan_state_or_wrench_never_crashes(pipe) -> None:
-    loop = Loop(pipe)
+def test_nan_state_or_wrench_never_crashes(pipe, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.select(ControlMode.ADMITTANCE)
     out = loop.tick(np.array([np.nan, 0, 0, 0, 0, 0]))

@@ -17,36 +17,11 @@ from pdlor.control.pipeline import (
     PipelineConfig,
 )
 from pdlor.control.safety import SafetyConfig
-from pdlor.drivers.base import ArmState, Wrench
 from pdlor.errors import LifecycleError, LimitViolation
-from pdlor.geometry import Pose, rotation_angle_rad, rotvec_to_matrix
+from pdlor.geometry import rotation_angle_rad, rotvec_to_matrix
 
 Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
 DT = 0.002
-
-
-class Loop:
-    """Drives a pipeline tick by tick; the arm follows the command exactly."""
-
-    def __init__(self, pipe: ControlPipeline, q0: np.ndarray = Q0) -> None:
-        self.pipe = pipe
-        self.q = q0.copy()
-        self.dq = np.zeros(6)
-        self.t = 0.0
-        self.outs = []
-
-    def tick(self, wrench_ft=None):
-        st = ArmState(self.t, self.q.copy(), self.dq.copy(), Pose.identity())
-        w = Wrench(self.t, np.zeros(3), np.zeros(3)) if wrench_ft is None else Wrench.from_array(self.t, wrench_ft)
-        out = self.pipe.tick(st, w, self.t)
-        if out.q_cmd_rad is not None:
-            self.q, self.dq = out.q_cmd_rad, out.dq_cmd_rad_s
-        self.outs.append(out)
-        self.t += DT
-        return out
-
-    def run(self, n: int) -> list:
-        return [self.tick() for _ in range(n)]
 
 
 @pytest.fixture
@@ -60,8 +35,8 @@ def _joint_profile(outs) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize(("v", "a"), [(0.3, 0.8), (0.6, 3.0)])
-def test_a_joint_move_keeps_to_its_speed_and_acceleration(pipe, v, a) -> None:
-    loop = Loop(pipe)
+def test_a_joint_move_keeps_to_its_speed_and_acceleration(pipe, v, a, track) -> None:
+    loop = track(pipe)
     loop.tick()
     goal = Q0 + np.array([0.8, -0.3, 0.4, 0.2, 0.0, -0.5])
     pipe.set_joint_target(goal, speed_rad_s=v, accel_rad_s2=a)
@@ -77,8 +52,8 @@ def test_a_joint_move_keeps_to_its_speed_and_acceleration(pipe, v, a) -> None:
     assert max(last) - min(last) <= 1
 
 
-def test_without_caps_a_joint_move_uses_the_smoother_limits_and_a_new_target_drops_the_caps(pipe) -> None:
-    loop = Loop(pipe)
+def test_without_caps_a_joint_move_uses_the_smoother_limits_and_a_new_target_drops_the_caps(pipe, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.set_joint_target(Q0 + np.array([1.0, 0, 0, 0, 0, 0]), speed_rad_s=0.2)
     slow = np.max(np.abs(_joint_profile(loop.run(400))[0]))
@@ -90,8 +65,8 @@ def test_without_caps_a_joint_move_uses_the_smoother_limits_and_a_new_target_dro
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
-def test_bad_joint_move_caps_are_refused_and_nothing_changes(pipe, bad) -> None:
-    loop = Loop(pipe)
+def test_bad_joint_move_caps_are_refused_and_nothing_changes(pipe, bad, track) -> None:
+    loop = track(pipe)
     loop.tick()
     with pytest.raises(LimitViolation):
         pipe.set_joint_target(Q0 + 0.1, speed_rad_s=bad)
@@ -112,8 +87,8 @@ def _line_check(ur10, outs, frame, p0, p1):
 
 
 @pytest.mark.parametrize(("frame", "v", "a"), [("tool0", 0.1, 1.2), ("flange", 0.25, 0.5), ("peg0", 0.05, 2.0)])
-def test_a_linear_move_goes_straight_at_its_speed_and_arrives_at_rest(pipe, ur10, frame, v, a) -> None:
-    loop = Loop(pipe)
+def test_a_linear_move_goes_straight_at_its_speed_and_arrives_at_rest(pipe, ur10, frame, v, a, track) -> None:
+    loop = track(pipe)
     loop.tick()
     T0 = ur10.fk(Q0, frame)
     T1 = T0.copy()
@@ -137,10 +112,10 @@ def test_a_linear_move_goes_straight_at_its_speed_and_arrives_at_rest(pipe, ur10
     assert (moving[-1] - moving[0]) * DT == pytest.approx(t_min, abs=0.06)
 
 
-def test_a_linear_move_turns_within_its_rotation_limits(ur10) -> None:
+def test_a_linear_move_turns_within_its_rotation_limits(ur10, track) -> None:
     cfg = PipelineConfig(linear_rot_speed_rad_s=0.5, linear_rot_accel_rad_s2=2.0)
     pipe = ControlPipeline(cfg, ur10)
-    loop = Loop(pipe)
+    loop = track(pipe)
     loop.tick()
     T0 = ur10.fk(Q0, "tool0")
     T1 = T0.copy()
@@ -155,8 +130,8 @@ def test_a_linear_move_turns_within_its_rotation_limits(ur10) -> None:
     assert rotation_angle_rad(R[-1], T1[:3, :3]) < 1e-5
 
 
-def test_a_linear_move_slows_down_where_the_joints_would_exceed_their_limits(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_a_linear_move_slows_down_where_the_joints_would_exceed_their_limits(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     T0 = ur10.fk(Q0, "tool0")
     T1 = T0.copy()
@@ -172,10 +147,10 @@ def test_a_linear_move_slows_down_where_the_joints_would_exceed_their_limits(pip
     assert np.allclose(ur10.fk(loop.q, "tool0")[:3, 3], T1[:3, 3], atol=1e-6)
 
 
-def test_an_unreachable_or_outside_line_is_refused_before_anything_moves(ur10) -> None:
+def test_an_unreachable_or_outside_line_is_refused_before_anything_moves(ur10, track) -> None:
     safety = SafetyConfig(workspace_min_b_m=(-1.5, -1.5, 0.05), workspace_max_b_m=(1.5, 1.5, 1.5))
     pipe = ControlPipeline(PipelineConfig(safety=safety), ur10)
-    loop = Loop(pipe)
+    loop = track(pipe)
     loop.tick()
     goal = Q0 + np.array([0.3, 0, 0, 0, 0, 0])
     pipe.set_joint_target(goal, speed_rad_s=0.5)
@@ -203,8 +178,8 @@ def test_an_unreachable_or_outside_line_is_refused_before_anything_moves(ur10) -
         pipe.move_linear(T0, "tool0", 0.1, 1.0)
 
 
-def test_a_linear_move_to_where_the_frame_already_is_holds_still(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_a_linear_move_to_where_the_frame_already_is_holds_still(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     q_goal = pipe.move_linear(ur10.fk(Q0, "flange"), "flange", 0.1, 1.0)
     assert np.allclose(q_goal, Q0, atol=1e-7)
@@ -213,8 +188,8 @@ def test_a_linear_move_to_where_the_frame_already_is_holds_still(pipe, ur10) -> 
     assert np.allclose(loop.q, Q0, atol=1e-7) and np.allclose(loop.dq, 0.0, atol=1e-6)
 
 
-def test_a_protective_stop_ends_a_linear_move_and_a_reset_does_not_resume_it(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_a_protective_stop_ends_a_linear_move_and_a_reset_does_not_resume_it(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     T1 = ur10.fk(Q0, "tool0")
     T1[:3, 3] += np.array([0.0, 0.2, 0.0])
@@ -229,8 +204,8 @@ def test_a_protective_stop_ends_a_linear_move_and_a_reset_does_not_resume_it(pip
     assert np.allclose(loop.q, q_stop, atol=1e-9)  # holds where it stopped
 
 
-def test_a_linear_move_started_while_the_arm_moves_joins_the_line(pipe, ur10) -> None:
-    loop = Loop(pipe)
+def test_a_linear_move_started_while_the_arm_moves_joins_the_line(pipe, ur10, track) -> None:
+    loop = track(pipe)
     loop.tick()
     pipe.set_joint_target(Q0 + np.array([0.5, 0, 0, 0, 0, 0]))
     loop.run(150)
@@ -273,12 +248,12 @@ class _IkHole:
         return getattr(self.kin, name)
 
 
-def test_an_ik_failure_on_the_way_stops_the_arm_on_the_line(ur10) -> None:
+def test_an_ik_failure_on_the_way_stops_the_arm_on_the_line(ur10, track) -> None:
     z = ur10.fk(Q0, "tool0")[2, 3]
     # the line rises 0.1 m, checked every 5 mm (21 points): the hole lies between two of them
     kin = _IkHole(ur10, z + 0.0413, z + 0.0438)  # the ticks' points lie 0.2 mm apart at 0.1 m/s
     pipe = ControlPipeline(PipelineConfig(), kin)
-    loop = Loop(pipe)
+    loop = track(pipe)
     loop.tick()
     T0 = ur10.fk(Q0, "tool0")
     T1 = T0.copy()
