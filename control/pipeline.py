@@ -372,15 +372,18 @@ class ControlPipeline:
         """POSITION mode: move frame ``frame`` (``tool0``, ``flange``, ``peg0``...) in a straight
         line from the pose of the current command to ``T_base_goal`` (T_base_<frame>), at most
         ``speed_m_s`` / ``accel_m_s2`` along the line and ``linear_rot_speed_rad_s`` /
-        ``linear_rot_accel_rad_s2`` in rotation (UR ``movel``), reached at rest. Each tick
-        solves the IK of the next pose on the line and ruckig follows that stream.
+        ``linear_rot_accel_rad_s2`` in rotation (UR ``movel``), reached at rest, on a
+        jerk-limited profile that also keeps every joint under 80 % of its speed and
+        acceleration limits. Each tick solves the IK of the next pose on the line and takes it
+        exactly where that stays within the smoother's limits (ruckig's stream follower
+        otherwise, e.g. while a motion under way is braked into the line).
 
         Before anything moves the path is checked at points ``linear_check_step_m`` /
         ``linear_check_step_rad`` apart (at most :data:`LINEAR_CHECK_POINTS_MAX`): IK, joint
         limits, the workspace box, no branch flip. A path that fails raises LimitViolation and
         nothing changes; in RECOVERY the goal must reduce the violation (SafetyStop otherwise).
-        If a tick's IK fails on the way (between the checked points) the arm stops on the line
-        at the last good point (the tick's status says ``ik_failed: linear move ...``).
+        If a tick's IK fails on the way (between the checked points) the arm brakes and goes
+        back to the last good point (the tick's status says ``ik_failed: linear move ...``).
         Returns the joints at the goal."""
         if self._mode is not ControlMode.POSITION:
             raise LifecycleError(f"a linear move needs POSITION mode (now {self._mode.value})")
