@@ -199,7 +199,7 @@ class _LinearPath:
     overshoot the speed). Time advances one control period per tick."""
 
     def __init__(self, T0: np.ndarray, T1: np.ndarray, frame: str) -> None:
-        self.T0, self.T1, self.frame = T0, T1, frame
+        self.frame = frame
         self._p0, self._dp = T0[:3, 3].copy(), T1[:3, 3] - T0[:3, 3]
         self._R0 = T0[:3, :3].copy()
         self._rv = _fast.matrix_to_rotvec(T0[:3, :3].T @ T1[:3, :3])  # the turn, in T0's axes
