@@ -333,6 +333,16 @@ class ControlPipeline:
         self._initialized = True
         self._stopping = False
 
+    def restore_initial_parameters(self) -> None:
+        """The controllers' per-episode parameters back to their configured values: the
+        stiffness action (``admittance.initial_action``, ``pd_force.lateral.initial_action``)
+        and the PD force set point. An episode reset (``ControlLoop.reset_world``) calls it, so
+        that an episode does not run on what the last one set. The mode stays as selected."""
+        c = self.cfg
+        self.admittance.set_stiffness_action(np.asarray(c.admittance.initial_action, dtype=np.float64))
+        self.pd_force.set_stiffness_action(np.asarray(c.pd_force.lateral.initial_action, dtype=np.float64))
+        self.pd_force.set_force_setpoint(c.pd_force.force_setpoint_n)
+
     def select(self, mode: ControlMode | str) -> None:
         """Switch mode without a jump: the new reference is the current commanded pose."""
         mode = ControlMode(mode)

@@ -540,8 +540,9 @@ class RobotClient:
                     timeout_s: float = 10.0) -> m.StepReply:
         """Simulated hardware only: world back to its initial state with the arm at home,
         at ``q_rad``, or with tool0 at ``pose_b`` (T_base_tool0); latched stops are cleared
-        when their cause is gone. Returns the state after the reset (works in both clock
-        modes)."""
+        when their cause is gone; the controllers' stiffness and force set point go back to
+        their configured values (the selected mode stays). Returns the state after the reset
+        (works in both clock modes)."""
         self._require_open()
         if q_rad is not None and pose_b is not None:
             raise LimitViolation("give q_rad or pose_b, not both")

@@ -575,8 +575,9 @@ class ControlLoop:
 
     def reset_world(self, q_rad: np.ndarray | None) -> None:
         """Simulation only: world back to its initial state with the arm at ``q_rad`` (None:
-        home), pipeline restarted from there, stops cleared if their cause is gone (a stop
-        whose cause persists stays latched). Raises LifecycleError on real hardware."""
+        home), pipeline restarted from there with its configured stiffness and force set point
+        (the selected mode stays), stops cleared if their cause is gone (a stop whose cause
+        persists stays latched). Raises LifecycleError on real hardware."""
         world = self.hw.world
         if world is None:
             raise LifecycleError("reset needs simulated hardware (--hardware sim)")
@@ -595,6 +596,7 @@ class ControlLoop:
         self.pipe.reset_safety(allow_recovery=False)
         self.pipe.safety.disarm_watchdog()
         self.pipe.reset_reference(st)
+        self.pipe.restore_initial_parameters()
         self._was_latched = self.pipe.safety.latched
         self._was_recovery = self.pipe.safety.recovery
         if not self._was_latched:

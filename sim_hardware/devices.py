@@ -75,7 +75,7 @@ class _Hold:
         self.q = q.copy()
         self.finished = True
 
-    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, k: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
         return self.q, np.zeros(6)
 
 
@@ -87,26 +87,30 @@ class _Servo:
     so a jump in the target never asks the joint motors for more than they can do.
 
     Evaluated every physics step, so it is written in plain floats (6 joints: several times
-    faster than small numpy arrays)."""
+    faster than small numpy arrays). Times are whole physics steps (``k``, the world's step
+    count) times ``dt``: the same command stream gives the same drive bit for bit, however long
+    the world ran before (differences of large clock readings round differently)."""
 
     kind = "servo"
     finished = True
 
     def __init__(self, q_now: np.ndarray, v_now: np.ndarray, dq_max: np.ndarray, accel: float,
-                 blend_s: float) -> None:
+                 blend_s: float, dt: float) -> None:
         self.q_drive = [float(x) for x in q_now]
         self.v_drive = [float(x) for x in v_now]
         self.q_target = list(self.q_drive)
         self.v_ff = [0.0] * 6
-        self.t_cmd = -math.inf
+        self.dt = float(dt)
+        self.k_cmd: int | None = None
         self.ff_timeout = _SERVO_FF_TIMEOUT_S
         self.period = 0.0
         self.dq_max = [float(x) for x in dq_max]
         self.accel = float(accel)
         self.blend_s = float(blend_s)
 
-    def command(self, q: np.ndarray, t: float) -> None:
-        gap = t - self.t_cmd
+    def command(self, q: np.ndarray, k: int) -> None:
+        """A new target ``q`` before physics step ``k``."""
+        gap = math.inf if self.k_cmd is None else (k - self.k_cmd) * self.dt
         qn = [float(x) for x in q]
         if 0.0 < gap <= _SERVO_FF_TIMEOUT_S:
             v = [(a - b) / gap for a, b in zip(qn, self.q_target, strict=True)]
@@ -119,12 +123,13 @@ class _Servo:
             self.v_ff = [0.0] * 6
             self.period = 0.0
         self.q_target = qn
-        self.t_cmd = t
+        self.k_cmd = k
 
-    def sample(self, t: float, dt: float) -> tuple[list[float], list[float]]:
-        if t - self.t_cmd > self.ff_timeout:
+    def sample(self, k: int, dt: float) -> tuple[list[float], list[float]]:
+        since = math.inf if self.k_cmd is None else (k - self.k_cmd) * dt
+        if since > self.ff_timeout:
             self.v_ff = [0.0] * 6
-        lead = min(0.0, t - self.t_cmd - self.period)
+        lead = min(0.0, since - self.period)
         a, blend, amax_dt = self.accel, self.blend_s, self.accel * dt
         qd, vd = self.q_drive, self.v_drive
         q_out, v_out = [0.0] * 6, [0.0] * 6
@@ -167,7 +172,7 @@ class _Speed:
     def finished(self) -> bool:
         return self.stopping and not np.any(self.v)
 
-    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, k: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
         dv = self.v_target - self.v
         m = float(np.max(np.abs(dv)))
         lim = self.accel * dt
@@ -181,20 +186,22 @@ class _Speed:
 
 class _JointPath:
     """Time-parametrised joint path: a synchronised trapezoid between two configurations, or a
-    piecewise-linear interpolation of waypoints under a trapezoidal path parameter."""
+    piecewise-linear interpolation of waypoints under a trapezoidal path parameter. It starts
+    at physics step ``k0``; its time is whole steps since then."""
 
     kind = "move"
 
-    def __init__(self, t0: float, waypoints: np.ndarray, T: float, ta: float, vp: float, length: float) -> None:
-        self.t0 = t0
+    def __init__(self, k0: int, waypoints: np.ndarray, T: float, ta: float, vp: float, length: float) -> None:
+        self.k0 = k0
         self.w = waypoints  # (N, 6), N >= 2, equally spaced in path parameter
         self.T, self.ta, self.vp, self.length = T, ta, vp, length
         self.finished = False
         self.q_end = waypoints[-1].copy()
 
-    def sample(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        s, ds = trapezoid_sample(t - self.t0, self.T, self.ta, self.vp, self.length)
-        if t - self.t0 >= self.T:
+    def sample(self, k: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        t = (k - self.k0) * dt
+        s, ds = trapezoid_sample(t, self.T, self.ta, self.vp, self.length)
+        if t >= self.T:
             self.finished = True
             return self.q_end, np.zeros(6)
         n = len(self.w) - 1
@@ -262,12 +269,13 @@ class SimArm(Arm):
 
     # -------------------------------------------------------------- called by the world
 
-    def _pre_step(self, t_s: float, dt_s: float) -> None:
-        """Evaluate the motion generator for time ``t_s`` and set the joint drives."""
+    def _pre_step(self, k: int, dt_s: float) -> None:
+        """Evaluate the motion generator for the start of physics step ``k`` (the world's step
+        count) and set the joint drives."""
         gen = self._gen
         if gen.kind == "hold" and self._q_cmd is gen.q:  # type: ignore[union-attr]
             return  # drive already holding this target
-        q, dq = gen.sample(t_s, dt_s)
+        q, dq = gen.sample(k, dt_s)
         lo, hi = self._q_min_l, self._q_max_l
         if any(x < lo[i] or x > hi[i] for i, x in enumerate(q)):
             # Only speed_joint can run into a limit (other targets are checked up front).
@@ -384,8 +392,8 @@ class SimArm(Arm):
             if not isinstance(self._gen, _Servo):
                 cfg = self.world.config
                 self._gen = _Servo(np.asarray(self._q_cmd, dtype=np.float64), self._v_cmd, self._dq_max,
-                                   cfg.servo_accel_limit_rad_s2, cfg.servo_blend_s)
-            self._gen.command(q, self.world.clock.now_s())
+                                   cfg.servo_accel_limit_rad_s2, cfg.servo_blend_s, self.world.physics_dt_s)
+            self._gen.command(q, self.world.steps)
 
     def speed_joint(self, dq_rad_s: np.ndarray, accel_rad_s2: float = 1.4) -> None:
         with self.world.lock:
@@ -410,7 +418,7 @@ class SimArm(Arm):
                 if np.any(peak > self._dq_max + 1e-12):
                     raise LimitViolation(f"{self.name}: speed_rad_s={v} exceeds a joint speed limit {self._dq_max}")
             T, ta, vp = trapezoid_duration(D, v, a)
-            self._gen = _JointPath(self.world.clock.now_s(), np.stack([q0, q1]), T, ta, vp, D)
+            self._gen = _JointPath(self.world.steps, np.stack([q0, q1]), T, ta, vp, D)
 
     def move_pose(self, pose_b: Pose, speed_m_s: float = 0.25, accel_m_s2: float = 1.2) -> None:
         """Straight-line move of frame ``pose_b.child`` (``tool0`` or any kinematics frame such as
@@ -474,7 +482,7 @@ class SimArm(Arm):
                 T *= stretch
                 ta *= stretch
                 vp_s = 1.0 / (T - ta)
-            self._gen = _JointPath(self.world.clock.now_s(), W, T, ta, vp_s, 1.0)
+            self._gen = _JointPath(self.world.steps, W, T, ta, vp_s, 1.0)
 
     def stop(self, decel_rad_s2: float = 2.0) -> None:
         with self.world.lock:

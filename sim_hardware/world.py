@@ -437,6 +437,7 @@ class SimWorld:
         self._ft: SimForceTorque | None = None
         self._camera: SimCamera | None = None
         self._q_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._ft_at_rest: tuple[int, np.ndarray] | None = None  # (step count, reading): see reset()
         self.hosted_contact_cell = None
         """The contact cell this world built (``config.contact_cell``), else None."""
 
@@ -518,6 +519,13 @@ class SimWorld:
         self._ft_com_offset = np.asarray(
             pb.getDynamicsInfo(self.arm_id, self.ft_joint, physicsClientId=cid)[3], dtype=np.float64)
         self._ft_com_xyz = tuple(float(v) for v in self._ft_com_offset)
+        parent = {j: pb.getJointInfo(self.arm_id, j, physicsClientId=cid)[16]
+                  for j in range(pb.getNumJoints(self.arm_id, physicsClientId=cid))}
+        sub = {self.ft_joint}
+        for j in sorted(parent):  # URDF link indices: a parent comes before its children
+            if parent[j] in sub:
+                sub.add(j)
+        self._ft_subtree = sorted(sub - {self.ft_joint})
         self._labels[(self.arm_id, self.flange_link)] = ("flange", "end_flange")
         for i, li in enumerate(self.peg_links):
             self._labels[(self.arm_id, li)] = ("peg", f"peg{i}")
@@ -691,6 +699,9 @@ class SimWorld:
                 self.set_tool_pose(i, self.T_base_rack @ self._T_rack_tool0[i])
             self._q_cache = None
             self._contact_wrench_ft = np.zeros(6)
+            # PyBullet computes joint reactions only in a step: until the next one the sensor
+            # would report the last episode's. It reads the payload's weight instead, as at rest.
+            self._ft_at_rest = (self._steps, self._payload_weight_ft())
             cell = self.hosted_contact_cell
             if cell is not None and self._contact_model is cell:
                 cell.restore_initial_state()  # fresh Bullet caches: an episode must not depend on the last
@@ -714,7 +725,7 @@ class SimWorld:
                 if arm is not None:
                     # Set-points are for the start of the step: PyBullet's position motor ends
                     # the step at set-point + target velocity * dt.
-                    arm._pre_step(self.clock.now_s(), dt)
+                    arm._pre_step(self._steps, dt)
                 pb.stepSimulation(physicsClientId=self.cid)
                 self._steps += 1
                 self._q_cache = None
@@ -800,6 +811,12 @@ class SimWorld:
         PyBullet's reaction at the sensor joint plus the contact model's wrench (N, N*m)."""
         with self.lock:
             self._check_open()
+            rest = self._ft_at_rest
+            if rest is not None and rest[0] == self._steps:
+                w = rest[1].copy()  # no physics step since a reset
+                if self._contact_model is not None:
+                    w += self._contact_wrench_ft
+                return w
             fx, fy, fz, tx, ty, tz = pb.getJointState(self.arm_id, self.ft_joint, physicsClientId=self.cid)[2]
             # PyBullet reports the reaction that the parent exerts on the child (the tool), axes
             # of the child's frame, moment about the child's centre of mass; the tool exerts the
@@ -812,6 +829,25 @@ class SimWorld:
             if self._contact_model is not None:
                 w += self._contact_wrench_ft
             return w
+
+    def _payload_weight_ft(self) -> np.ndarray:
+        """The static reading now: the weight of the sensor's outer link and everything it
+        carries (end flange, pegs), ``ft_sensor`` frame, moment about its origin (N, N*m)."""
+        cid = self.cid
+        links = [self.ft_joint, *self._ft_subtree]
+        st = pb.getLinkState(self.arm_id, self.ft_joint, computeForwardKinematics=True, physicsClientId=cid)
+        T_w_ft = _pose_matrix(st[4], st[5])
+        R_t = T_w_ft[:3, :3].T
+        g_ft = R_t @ np.array((0.0, 0.0, -self.config.gravity_m_s2))
+        f = np.zeros(3)
+        tau = np.zeros(3)
+        for li in links:
+            mass = pb.getDynamicsInfo(self.arm_id, li, physicsClientId=cid)[0]
+            com_w = pb.getLinkState(self.arm_id, li, computeForwardKinematics=True, physicsClientId=cid)[0]
+            r = R_t @ (np.asarray(com_w) - T_w_ft[:3, 3])
+            f += mass * g_ft
+            tau += np.cross(r, mass * g_ft)
+        return np.concatenate([f, tau])
 
     # ------------------------------------------------------------------ objects
 

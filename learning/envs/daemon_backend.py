@@ -19,12 +19,13 @@ the order of commands and ticks is fixed)
 ------------------------------------------------------------------------------------------
 1. ``reset`` query: world back to its initial state (contact cell rebuilt) with tool0 at the
    hand-off pose (daemon IK from home), latched stops cleared, pipeline re-referenced.
-2. ``step(1, SelectController(POSITION))`` (hold; the reset's own F/T read still carries the
-   previous episode's last joint reaction, and it is this tick's pipeline input), 24 more hold
-   ticks (the teleported arm's drives settle), then ``step(1, SelectController(ADMITTANCE))``:
-   52 ms of settling in all; the admittance reference
-   is the commanded flange pose (the hand-off pose). Resets are reproducible: the same seed gives
-   the same observations whatever ran before.
+2. ``step(1, SelectController(POSITION))`` (hold), 24 more hold ticks (the teleported arm's
+   drives take the load), then ``step(1, SelectController(ADMITTANCE))``: 52 ms of settling in
+   all; the admittance reference is the commanded flange pose (the hand-off pose). Episodes are
+   reproducible bit for bit: the same seed and actions give the same observations, rewards and
+   infos whatever ran before (the reset restores the configured stiffness, its F/T reading is
+   the payload's weight rather than PyBullet's last reaction, and the simulated UR times its
+   motions in whole physics steps).
 3. Each policy step (``n_ctrl`` = 10 ticks): the first query carries ``Stiffness(action)``
    (1 tick); the following queries carry ``TargetPose`` = the task's reference (insertion path
    + scripted offset) at the query's last tick, sent only when it changed. With
@@ -368,12 +369,10 @@ class DaemonBackend(EpisodeTask):
         self.M_inv = np.linalg.inv(self.M)
         T_tool0 = self._to_base(T_start) @ self.T_flange_tool0
         self.robot.reset_world(pose_b=_pose7(T_tool0))
-        # One tick holding in POSITION mode first: the reset's own F/T read happens before any
-        # physics step (PyBullet still reports the previous episode's joint reaction), and that
-        # is the next tick's pipeline input; in POSITION mode it moves nothing.
+        # Hold in POSITION mode while the teleported arm's drives take the load.
         r = self._query(1, m.SelectController(int(m.ControllerMode.POSITION)))
         r = self._query(SETTLE_TICKS - 1)
-        if r.safety.latched:  # tripped on that stale reading
+        if r.safety.latched:  # a stop the settling tripped (none is expected)
             self._query(1, m.ResetProtectiveStop())
         self._last_reply = self._query(1, m.SelectController(int(m.ControllerMode.ADMITTANCE)))
         self._last_target = None

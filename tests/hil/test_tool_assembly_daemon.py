@@ -44,33 +44,49 @@ def _run(env, seed, action, n):
 
 
 def test_env_checker_spaces_and_reward_consistency(denv):
-    """gymnasium's checks (its check_env minus the exact info comparison of
-    check_step_determinism, see below), spaces, reward consistency."""
-    ec.check_reset_return_type(denv)
-    ec.check_reset_seed_determinism(denv)  # exact: same seed -> same observation
-    ec.check_reset_options(denv)
+    """gymnasium's check_env in full (its step determinism compares info exactly), spaces,
+    reward consistency."""
+    ec.check_env(denv, skip_render_check=True)
     env_reset_passive_checker(denv, seed=3)
     env_step_passive_checker(denv, denv.action_space.sample())
-    # step determinism: after other episodes the daemon's world is not bit-identical to the last
-    # reset (differences ~1e-9 rad in the joints after a step); gymnasium's check_env compares
-    # info exactly and fails on the peg depths, the observations agree to its 1e-5 tolerance
-    a = denv.action_space.sample()
-    denv.reset(seed=11)
-    o0, r0, *_ = denv.step(a)
-    denv.reset(seed=12)
-    for _ in range(3):
-        denv.step(denv.action_space.sample())
-    denv.reset(seed=11)
-    o1, r1, *_ = denv.step(a)
-    for k in o0:
-        assert np.allclose(o0[k], o1[k], rtol=1e-5, atol=1e-5), k
-    assert r0 == r1
     obs, info = denv.reset(seed=5)
     assert denv.observation_space.contains(obs)
     obs2, r, term, trunc, info = denv.step(denv.action_space.sample())
     assert denv.observation_space.contains(obs2)
     assert r == float(denv.compute_reward(obs2["achieved_goal"], obs2["desired_goal"], info))
     assert info["peg_depths_m"].shape == (3,)
+
+
+def test_a_seeded_episode_replays_bit_for_bit_after_others(denv):
+    """The daemon's world reset leaves nothing of the episodes before: the same seed and actions
+    give the same observations, rewards and infos exactly, here through first contact (the
+    pegs land on the face at ~step 7 and press on it)."""
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(0.0, 1.0, (25, 6))
+
+    def episode(seed):
+        obs, _ = denv.reset(seed=seed)
+        out = [obs]
+        for a in actions:
+            obs, r, term, trunc, info = denv.step(a)
+            out.append((obs, r, term, trunc, info))
+            if term or trunc:
+                break
+        return out
+
+    first = episode(1)
+    episode(4)  # other episodes, one with other actions, in between
+    denv.reset(seed=2)
+    for _ in range(10):
+        denv.step(LOW)
+    again = episode(1)
+    assert len(first) == len(again) > 1
+    for x, y in zip(first[1:], again[1:], strict=True):
+        for k in x[0]:
+            assert np.array_equal(x[0][k], y[0][k]), k
+        assert x[1:4] == y[1:4]
+        assert np.array_equal(x[4]["peg_depths_m"], y[4]["peg_depths_m"])
+    assert max(abs(float(o[0]["observation"][8])) for o in first[1:]) > 0.05  # it did touch
 
 
 def test_aligned_episode_inserts_through_the_daemon(denv):

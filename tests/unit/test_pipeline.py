@@ -343,3 +343,20 @@ def test_reset_after_a_protective_stop_restarts_from_where_the_arm_holds_not_fro
         out = pipe.tick(st, free, t)
         assert out.status == "ok"
         assert np.allclose(out.q_cmd_rad, q_arm, atol=1e-9) and np.allclose(out.dq_cmd_rad_s, 0.0)
+
+
+def test_restore_initial_parameters_undoes_what_an_episode_set_and_keeps_the_mode(pipe, ur10, track) -> None:
+    loop = track(pipe)
+    loop.tick()
+    pipe.select(ControlMode.ADMITTANCE)
+    k0 = pipe.admittance.stiffness
+    pipe.set_stiffness_action(np.full(6, 0.9))
+    pipe.pd_force.set_force_setpoint(-35.0)
+    assert not np.allclose(pipe.admittance.stiffness, k0)
+    pipe.restore_initial_parameters()
+    cfg = pipe.cfg
+    assert np.array_equal(pipe.admittance.action, np.asarray(cfg.admittance.initial_action))
+    assert np.array_equal(pipe.admittance.stiffness, k0)
+    assert np.array_equal(pipe.pd_force._adm.action, np.asarray(cfg.pd_force.lateral.initial_action))  # noqa: SLF001
+    assert pipe.pd_force.force_setpoint_n == cfg.pd_force.force_setpoint_n
+    assert pipe.mode is ControlMode.ADMITTANCE

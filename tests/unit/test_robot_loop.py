@@ -372,3 +372,23 @@ def test_a_tick_records_where_its_time_went() -> None:
     assert sec["publish"] >= 0.003 and max(sec, key=sec.__getitem__) == "publish"
     assert sum(sec.values()) <= took
     loop.shutdown()
+
+
+def test_a_world_reset_starts_the_episode_on_the_configured_stiffness() -> None:
+    """An episode must not run on the stiffness the last one's policy set (the daemon's reset
+    query is this call)."""
+    hw = build_hardware("sim", 500.0, True)
+    try:
+        loop = ControlLoop(hw, ListSink(), LoopConfig(rate_hz=500.0, lockstep=True))
+        loop.start()
+        k0 = loop.pipe.admittance.stiffness
+        loop.submit("cmd/controller", m.SelectController(int(m.ControllerMode.ADMITTANCE)))
+        loop.submit("cmd/stiffness", m.Stiffness(np.full(6, 0.9)))
+        run(loop, 2, feed=True)
+        assert not np.allclose(loop.pipe.admittance.stiffness, k0)
+        loop.reset_world(None)
+        assert np.array_equal(loop.pipe.admittance.stiffness, k0)
+        assert loop.pipe.mode.name == "ADMITTANCE"  # the selection stays
+        loop.shutdown()
+    finally:
+        hw.close()

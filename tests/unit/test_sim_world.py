@@ -470,6 +470,63 @@ def test_static_ft_reads_the_payload_weight_in_the_sensor_frame_and_zero_removes
     assert np.linalg.norm(ft.read().force_n) > 1.0
 
 
+def test_the_ft_reading_right_after_a_reset_is_the_payload_weight_at_the_new_pose(w):
+    """PyBullet computes joint reactions only in a step: before one, the sensor would repeat the
+    last episode's. A reset's reading is the weight at the new pose, and the physics agrees."""
+    cfg = w.config
+    devs = w.devices()
+    ft, arm = devs.ft, devs.arm
+    if ft.lifecycle is Lifecycle.UNCONFIGURED:
+        ft.configure()
+    ft._bias = np.zeros(6)  # noqa: SLF001 - unbiased
+    m = _payload_mass(cfg)
+    home = np.asarray(cfg.q_home_rad)
+    arm.move_joint(home + np.array([0.0, 0.0, 0.0, 0.3, 0.9, 0.0]), 1.0, 3.0)
+    w.step(400)  # the tool tilted, reacting to the move
+    before = ft.read().as_array()
+    q = home + np.array([0.2, -0.1, 0.2, -0.4, 0.6, 1.1])
+    w.reset(q)
+    at_reset = ft.read().as_array()
+    R = w.kinematics.fk(q, "ft_sensor")[:3, :3]
+    f_expected = R.T @ np.array([0.0, 0.0, -m * GRAVITY_M_S2])
+    assert np.linalg.norm(at_reset[:3] - f_expected) < 1e-5  # PyBullet link frames: ~1e-7
+    assert np.linalg.norm(before[:3] - f_expected) > 1.0  # the stale reading would be far off
+    w.step(1)
+    assert np.linalg.norm(ft.read().as_array() - at_reset) < 0.01  # PyBullet's, as the drives take the load
+    w.step(300)
+    assert np.linalg.norm(ft.read().as_array() - at_reset) < 2e-3
+
+
+def test_motion_after_a_reset_replays_bit_for_bit_whatever_ran_before(w):
+    """Servo streams and joint moves time themselves in whole physics steps: after a reset the
+    same commands give the same joint states exactly, however long the world ran (the clock
+    keeps running, and differences of large clock readings round differently)."""
+    arm = w.devices().arm
+    home = np.asarray(w.config.q_home_rad)
+    dq = np.array([0.3, -0.2, 0.25, 0.2, -0.3, 0.4])
+
+    def episode():
+        w.reset()
+        out = []
+        for k in range(1, 151):
+            arm.servo_joint(home + (0.5 - 0.5 * math.cos(math.pi * k / 150)) * dq)
+            w.step(2)
+            out.append(w.joint_state()[0])
+        arm.move_joint(home, 0.8, 2.0)
+        for _ in range(100):
+            w.step(3)
+            out.append(w.joint_state()[0])
+        return np.array(out)
+
+    first = episode()
+    arm.move_joint(home - 0.2, 1.0, 3.0)
+    w.step(3777)
+    assert w.clock.now_s() > 4.0
+    again = episode()
+    assert np.max(np.abs(first - home)) > 0.2
+    assert np.array_equal(first, again)
+
+
 class _PushUp:
     """A contact model that pushes back along the flange z once the flange is below a plane."""
 
