@@ -165,3 +165,17 @@ def test_frames_have_codes() -> None:
         assert m.frame_name(m.frame_code(f)) == f
     with pytest.raises(ProtocolError):
         m.frame_code("nowhere")
+
+
+def test_the_readme_documents_every_key_and_every_message_type() -> None:
+    """The README's key-space and payload tables are the wire's reference for client authors
+    in other languages: a key or a type the schema defines and they lack is a gap."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    rows = {line.split("|")[1].strip() for line in readme.splitlines() if line.startswith("| `")}
+    missing_keys = [s.suffix for s in m.KEY_TABLE if f"`{s.suffix}`" not in rows]
+    missing_types = [t.name for t in m.MsgType
+                     if not any(r.startswith(f"`{t.name}` ({int(t)})") or f"`{t.name}` ({int(t)})" in r for r in rows)]
+    assert not missing_keys, missing_keys
+    assert not missing_types, missing_types
