@@ -51,6 +51,7 @@ from pdlor.kinematics import ToolGeometry
 from pdlor.sim_hardware.tool_geometry import (
     T_TOOL_FLANGE_GOAL,
     PegHoleGeometry,
+    face_boxes,
     hole_boxes,
     tool_hole_positions_m,
 )
@@ -270,11 +271,13 @@ class ContactCell:
         go into several static bodies that share the tool pose."""
         pb, c = self._pb, self._cid
         holes = tool_hole_positions_m(self.tool_geometry.peg_positions_m)
-        boxes = [b for xy in holes for b in hole_boxes(spec.geometry, xy)]
+        hole = [b for xy in holes for b in hole_boxes(spec.geometry, xy)]
+        face = face_boxes(spec.geometry, holes)  # bodies of their own, after the holes'
+        chunks = [hole[i:i + _MAX_COMPOUND] for i in range(0, len(hole), _MAX_COMPOUND)]
+        chunks += [face[i:i + _MAX_COMPOUND] for i in range(0, len(face), _MAX_COMPOUND)]
         T = self._tool_matrix(spec.position_cell_m, spec.yaw_rad)
         bodies = []
-        for i0 in range(0, len(boxes), _MAX_COMPOUND):
-            chunk = boxes[i0:i0 + _MAX_COMPOUND]
+        for chunk in chunks:
             col = pb.createCollisionShapeArray(
                 shapeTypes=[pb.GEOM_BOX] * len(chunk),
                 halfExtents=[[h * S for h in b.half_extents_m] for b in chunk],

@@ -48,6 +48,10 @@ class PegHoleGeometry:
     three pegs in contact); bench/validate_contact.py checks the jam/block fidelity."""
     wall_outer_radius_m: float = 0.013
     """Outer radius of each hole's ring of wall boxes (the tool face around the hole)."""
+    face_radius_m: float = 0.045
+    """Radius of the tool flange's top face (the world's ``flange_radius_m``): outside the hole
+    rings it is a floor of boxes (:func:`face_boxes`), so a peg that lands away from every hole
+    meets the face; 0 models the rings alone."""
     end_flange_radius_m: float = 0.042
     """Radius of the end flange disc that carries the pegs."""
     end_flange_thickness_m: float = 0.008
@@ -64,6 +68,8 @@ class PegHoleGeometry:
             raise ConfigError("chamfer_m must be in [0, hole_depth_m)")
         if self.wall_outer_radius_m <= self.hole_diameter_m / 2 + self.chamfer_m + 1e-4:
             raise ConfigError("wall_outer_radius_m must exceed the hole radius plus the chamfer")
+        if not (self.face_radius_m == 0.0 or self.face_radius_m > self.wall_outer_radius_m):
+            raise ConfigError("face_radius_m must be 0 (no face) or exceed wall_outer_radius_m")
 
     @property
     def radial_clearance_m(self) -> float:
@@ -161,6 +167,55 @@ def hole_boxes(geom: PegHoleGeometry, center_xy_m: tuple[float, float]) -> list[
                              tuple(qb)))
     bottom_h = 0.002
     boxes.append(Box((Ro, Ro, bottom_h / 2), (cx, cy, -depth - bottom_h / 2), (0.0, 0.0, 0.0, 1.0)))
+    return boxes
+
+
+FACE_ROW_M = 0.003
+"""Height of the strips (along the tool's y) that :func:`face_boxes` lays the face in."""
+FACE_RECESS_M = 5e-5
+"""The face boxes' top lies this far below the rings' tops (z = 0)."""
+
+
+def face_boxes(geom: PegHoleGeometry, hole_centers_xy_m: list[tuple[float, float]]) -> list[Box]:
+    """The tool face outside the holes' rings of wall boxes, as boxes from z = -hole_depth_m up
+    to z = -``FACE_RECESS_M`` within the disc of ``face_radius_m``: strips ``FACE_ROW_M`` high
+    along y, each cut where it crosses a ring (``wall_outer_radius_m``), so no box overlaps a
+    ring (two coplanar boxes under a peg make Bullet's contacts catch on the inner edges). A
+    strip's box ends at the ring's chord at the strip's nearer edge, leaving slivers about
+    ``FACE_ROW_M`` wide radially outside the rings, far narrower than a peg.
+
+    The recess keeps a flange that sits on the rings resting on them alone (as validated
+    before the face existed: the many coplanar strips under the 84 mm end flange disc made its
+    seated force jitter) while a peg that lands away from every ring still meets a floor."""
+    Rf = geom.face_radius_m
+    if Rf <= 0.0:
+        return []
+    rho = geom.wall_outer_radius_m
+    depth = geom.hole_depth_m
+    boxes: list[Box] = []
+    n_rows = max(1, math.ceil(2 * Rf / FACE_ROW_M))
+    h = 2 * Rf / n_rows
+    for k in range(n_rows):
+        y0, y1 = -Rf + k * h, -Rf + (k + 1) * h
+        y_far = max(abs(y0), abs(y1))
+        if y_far >= Rf:
+            y_far = min(abs(y0), abs(y1))  # the outermost strips: keep the part inside the disc
+        w = math.sqrt(max(0.0, Rf * Rf - y_far * y_far))
+        blocked = []
+        for cx, cy in hole_centers_xy_m:
+            dy = 0.0 if y0 <= cy <= y1 else min(abs(cy - y0), abs(cy - y1))
+            if dy < rho:
+                half = math.sqrt(rho * rho - dy * dy)
+                blocked.append((cx - half, cx + half))
+        x = -w
+        for b0, b1 in sorted(blocked) + [(w, w)]:
+            if b0 > x + 1e-6:
+                x1 = min(b0, w)
+                if x1 > x + 1e-6:
+                    hz = (depth - FACE_RECESS_M) / 2
+                    boxes.append(Box(((x1 - x) / 2, h / 2, hz), ((x + x1) / 2, (y0 + y1) / 2, -FACE_RECESS_M - hz),
+                                     (0.0, 0.0, 0.0, 1.0)))
+            x = max(x, b1)
     return boxes
 
 

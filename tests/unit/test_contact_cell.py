@@ -7,6 +7,7 @@ the same cases as a table."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -20,7 +21,13 @@ from pdlor.sim_hardware.contact_cell import (
     ToolSpec,
     insertion_probe,
 )
-from pdlor.sim_hardware.tool_geometry import PegHoleGeometry, hole_boxes
+from pdlor.sim_hardware.tool_geometry import (
+    FACE_RECESS_M,
+    FACE_ROW_M,
+    PegHoleGeometry,
+    face_boxes,
+    hole_boxes,
+)
 
 N_EP = int(os.environ.get("PDLOR_CONTACT_EPISODES", "50"))
 ONE_PEG = ToolGeometry(peg_positions_m=((0.0, 0.0),))
@@ -134,6 +141,43 @@ def test_offset_beyond_clearance_is_blocked_at_surface(cell, offset_mm):
         assert r.max_penetration_m < 0.02e-3, (ep, r)  # no tunnelling
         assert r.final_wrench_ft[2] < -30.0, (ep, r)  # the 40 N push shows as -Fz
         assert r.max_speed_m_s < 0.1, (ep, r)
+
+
+@pytest.mark.parametrize("offset_mm", [21.0, 30.0])
+def test_a_peg_far_from_every_hole_lands_on_the_face(cell, offset_mm):
+    """Outside the holes' rings of wall boxes the tool face is a floor of boxes whose top lies
+    FACE_RECESS_M below the rings' (before it, such a peg fell through the tool)."""
+    rng = np.random.default_rng(int(offset_mm))
+    for ep in range(10):
+        az = rng.uniform(0, 2 * np.pi)
+        r = insertion_probe(cell, tilt_rad=0.0, offset_m=offset_mm * 1e-3, direction_rad=az,
+                            target_depth_m=0.002, hold_s=0.03)
+        assert r.finite, ep
+        assert FACE_RECESS_M - 0.02e-3 < r.final_depth_m < FACE_RECESS_M + 0.02e-3, (ep, r)
+        assert r.max_penetration_m < FACE_RECESS_M + 0.02e-3, (ep, r)
+        assert r.final_wrench_ft[2] < -30.0, (ep, r)  # the 40 N push shows as -Fz
+
+
+def test_face_boxes_cover_the_face_outside_the_rings_and_never_reach_into_them():
+    holes = [(0.03, 0.0), (-0.015, 0.026), (-0.015, -0.026)]
+    boxes = face_boxes(GEOM, holes)
+    Ro = GEOM.wall_outer_radius_m
+    for b in boxes:
+        (hx, hy, hz), (cx, cy, cz) = b.half_extents_m, b.center_m
+        assert cz + hz == pytest.approx(-FACE_RECESS_M) and cz - hz == pytest.approx(-GEOM.hole_depth_m)
+        for px, py in holes:  # the box's nearest point to each hole axis lies outside its ring
+            assert math.hypot(max(abs(px - cx) - hx, 0.0), max(abs(py - cy) - hy, 0.0)) >= Ro - 1e-9
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.045, 0.045, (20000, 2))
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    d_ring = np.min([np.hypot(pts[:, 0] - px, pts[:, 1] - py) for px, py in holes], axis=0)
+    face = (r < 0.0425) & (d_ring > Ro + FACE_ROW_M + 0.0005)  # away from the rim and the slivers
+    inside = np.zeros(len(pts), dtype=bool)
+    for b in boxes:
+        (hx, hy, _), (cx, cy, _) = b.half_extents_m, b.center_m
+        inside |= (np.abs(pts[:, 0] - cx) <= hx) & (np.abs(pts[:, 1] - cy) <= hy)
+    assert face.sum() > 5000 and np.all(inside[face])
+    assert face_boxes(dataclasses.replace(GEOM, face_radius_m=0.0), holes) == []
 
 
 @pytest.mark.slow

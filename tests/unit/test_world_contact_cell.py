@@ -9,6 +9,7 @@ import pytest
 
 from pdlor.drivers.base import Lifecycle
 from pdlor.errors import ConfigError
+from pdlor.sim_hardware.tool_geometry import FACE_RECESS_M
 from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld, SimWorldConfig
 
 TOOL = 1  # the middle tool flange (home is above it)
@@ -90,6 +91,24 @@ def test_static_reading_is_the_payload_and_pressing_on_the_face_gives_contact_fo
     w.reset()
     w.step(20)
     assert np.linalg.norm(w._contact_wrench_ft[:3]) < 0.05
+
+
+def test_pegs_away_from_every_hole_stop_on_the_face(world):
+    """The tool turned 60 degrees: each peg lands 30 mm from the nearest hole, outside its ring
+    of wall boxes, on the face's floor of boxes (before it, the pegs sank into the tool with no
+    force: the coarse tool collisions are off while the cell is hosted)."""
+    w = world
+    T0 = _start(w, lateral_m=0.0, height_m=0.001)
+    c, s = np.cos(np.pi / 3), np.sin(np.pi / 3)
+    T0[:3, :3] = T0[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    w.reset(_q_for_flange(w, T0))
+    w.step(20)
+    _drive_down(w, T0, 0.003)  # 2 mm into the face
+    cw = w._contact_wrench_ft
+    assert np.linalg.norm(cw[:3]) > 20.0, cw
+    assert abs(cw[2]) > 0.9 * np.linalg.norm(cw[:3])
+    sunk = float((w.hosted_contact_cell.flange_pose_b()[:3, 3] - T0[:3, 3]) @ T0[:3, 2])
+    assert 0.0009 < sunk < 0.0011 + FACE_RECESS_M + 1e-4, sunk  # the 1 mm gap, then the face
 
 
 def test_aligned_pegs_enter_the_holes_when_the_arm_drives_them(world):
