@@ -541,9 +541,9 @@ class SimForceTorque(ForceTorqueSensor):
             w = self.world.ft_raw_ft()
             cfg = self.world.config
             if cfg.ft_noise_force_std_n > 0.0:
-                w[:3] += self.world.rng.normal(0.0, cfg.ft_noise_force_std_n, 3)
+                w[:3] += self.world.ft_rng.normal(0.0, cfg.ft_noise_force_std_n, 3)
             if cfg.ft_noise_torque_std_nm > 0.0:
-                w[3:] += self.world.rng.normal(0.0, cfg.ft_noise_torque_std_nm, 3)
+                w[3:] += self.world.ft_rng.normal(0.0, cfg.ft_noise_torque_std_nm, 3)
             return w
 
     def read(self) -> Wrench:
@@ -601,11 +601,11 @@ class SimCamera(RgbdCamera):
         cfg = w.config
         invalid = (z < cfg.depth_min_m) | (z > cfg.depth_max_m)
         if cfg.depth_noise_z2_1_m > 0.0:
-            z = z + (cfg.depth_noise_z2_1_m * z * z * w.rng.standard_normal(z.shape)).astype(np.float32)
+            z = z + (cfg.depth_noise_z2_1_m * z * z * w.camera_rng.standard_normal(z.shape)).astype(np.float32)
         if cfg.depth_unit_m > 0.0:
             z = (np.round(z / cfg.depth_unit_m) * cfg.depth_unit_m).astype(np.float32)
         if cfg.depth_hole_fraction > 0.0:
-            invalid |= w.rng.random(z.shape) < cfg.depth_hole_fraction
+            invalid |= w.camera_rng.random(z.shape) < cfg.depth_hole_fraction
         z = np.where(invalid, np.float32(0.0), z).astype(np.float32)
         self.last_segmentation = seg
         return RgbdFrame(stamp, seq, rgb, z, self._K, "camera_color_optical", 0), seg

@@ -193,7 +193,9 @@ class SimWorldConfig:
     move_pose_waypoint_dt_s: float = 0.004
     """Time between the IK waypoints of a Cartesian move (joint-linear in between)."""
     seed: int = 0
-    """Seed of the noise generators (depth, F/T)."""
+    """Seed of the sensor noise: the F/T sensor and the camera's depth each draw from their own
+    stream spawned from it (rendering never shifts the F/T noise); the streams run on across
+    world resets."""
     tool_geometry: ToolGeometry = field(default_factory=ToolGeometry)
     """Tool geometry shared with the kinematics (F/T offset, flange offset, pegs, camera pose)."""
     contact_cell: bool = False
@@ -428,7 +430,10 @@ class SimWorld:
         self.physics_dt_s = float(cfg.physics_dt_s)
         self.kinematics = UR10Kinematics(tool=cfg.tool_geometry)
         self.camera_pose_b = self.kinematics.T_base_camera.copy()
-        self.rng = np.random.default_rng(cfg.seed)
+        # one noise stream per sensor, so that rendering (depth noise) never shifts the F/T noise
+        ft_seed, camera_seed = np.random.SeedSequence(cfg.seed).spawn(2)
+        self.ft_rng = np.random.default_rng(ft_seed)
+        self.camera_rng = np.random.default_rng(camera_seed)
         self._contact_model: ContactModel | None = None
         self._contact_wrench_ft = np.zeros(6)
         self._steps = 0

@@ -640,6 +640,26 @@ def test_camera_noise_and_holes_at_320x240():
     w.close()  # idempotent
 
 
+def test_the_ft_noise_does_not_depend_on_what_the_camera_rendered():
+    """Each sensor has its own noise stream: a frame rendered in between leaves the F/T noise
+    as it was, and the seed fixes both."""
+    cfg = SimWorldConfig(camera_width_px=80, camera_height_px=60, depth_noise_z2_1_m=0.004,
+                         ft_noise_force_std_n=0.2, ft_noise_torque_std_nm=0.01, seed=3)
+    readings = []
+    for render in (False, True):
+        with SimWorld(cfg) as w:
+            devs = w.devices()
+            devs.ft.configure()
+            devs.camera.configure()
+            r = [devs.ft.raw()]
+            if render:
+                devs.camera.read()
+            r += [devs.ft.raw() for _ in range(3)]
+            readings.append(np.array(r))
+    assert np.array_equal(readings[0], readings[1])
+    assert np.std(readings[0][:, 0]) > 0.01  # the noise is on
+
+
 # ----------------------------------------------------------------------------- geometry
 
 
