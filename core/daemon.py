@@ -570,6 +570,9 @@ class Daemon:
         if self.loop is not None:
             with self._world_lock:
                 self.loop.shutdown()
+            # Zenoh may keep a declared callback's closure (and so this object) past the
+            # undeclare; the loop, its pipeline and ruckig's native objects must not wait on it
+            self.loop = None
         if self._sink is not None:
             self._sink.undeclare()
             self._sink = None
@@ -1273,8 +1276,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = d.run()
     finally:
-        d.close()
-    d.loop = None  # drop the pipeline (ruckig) before interpreter teardown
+        d.close()  # drops the loop: its pipeline (ruckig) must go before interpreter teardown
     gc.collect()
     log.info("stopped cleanly")
     return rc
