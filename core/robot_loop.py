@@ -319,8 +319,8 @@ class ControlLoop:
         for d in self.hw.devices.all():
             d.activate()
         if self.hw.advance is not None:
-            # Let the simulated arm settle (PyBullet reports no joint reaction force before the
-            # first physics step) so the F/T bias is a real reading.
+            # Let the simulated arm settle (before the first physics step the sensor reads the
+            # modelled payload weight, not PyBullet's reaction) so the F/T bias is a real reading.
             for _ in range(max(1, int(round(self.cfg.settle_s * self.cfg.rate_hz)))):
                 self.hw.advance()
         st = self._arm.read()

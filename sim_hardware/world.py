@@ -688,8 +688,10 @@ class SimWorld:
 
     def reset(self, q_rad: np.ndarray | None = None) -> None:
         """Back to the initial state: arm at ``q_rad`` (default ``q_home_rad``) at rest and holding,
-        tool flanges at their configured places, safety state normal, contact model reset.
-        The clock keeps running (timestamps stay monotonic)."""
+        tool flanges at their configured places, safety state normal, contact model reset; until
+        the next step the F/T sensor reads the payload's weight at the new pose. The clock keeps
+        running (timestamps stay monotonic); the arm's motions count whole steps, so the same
+        commands after a reset replay exactly."""
         with self.lock:
             self._check_open()
             q = np.asarray(self.config.q_home_rad if q_rad is None else q_rad, dtype=np.float64)
