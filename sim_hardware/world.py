@@ -756,14 +756,16 @@ class SimWorld:
         """Use ``model`` for the contact wrench (None: PyBullet's own coarse contacts only).
 
         While a model is set, the coarse collisions between the arm's tool (sensor, flange, pegs)
-        and the tool flanges/rack are disabled, so the contact cell alone decides."""
+        and the tool flanges are disabled, so the contact model alone decides there; the rack
+        (under and beside the tool flanges, below the reach of pegs in their holes) still
+        collides with the tool."""
         with self.lock:
             self._check_open()
             self._contact_model = model
             self._contact_wrench_ft = np.zeros(6)
             enable = 0 if model is not None else 1
             for li in self._tool_links:
-                for bid in [self.rack_id, *self.tool_ids]:
+                for bid in self.tool_ids:
                     nl = pb.getNumJoints(bid, physicsClientId=self.cid)
                     for lj in range(-1, nl):
                         pb.setCollisionFilterPair(self.arm_id, bid, li, lj, enable, physicsClientId=self.cid)

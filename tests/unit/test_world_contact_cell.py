@@ -111,6 +111,28 @@ def test_pegs_away_from_every_hole_stop_on_the_face(world):
     assert 0.0009 < sunk < 0.0011 + FACE_RECESS_M + 1e-4, sunk  # the 1 mm gap, then the face
 
 
+def test_the_rack_still_stops_the_tool_while_the_cell_is_hosted():
+    """The hosted cell replaces the coarse contacts of the tool flanges only: pegs driven onto
+    the rack beside them meet it (before, with every coarse tool contact off, they sank into
+    the rack with no force)."""
+    from pdlor.sim_hardware.world import ToolPlacement
+
+    with SimWorld(SimWorldConfig(contact_cell=True, tools=(ToolPlacement(-0.15),))) as w:
+        T_rack = w.T_base_rack
+        T0 = np.eye(4)
+        T0[:3, :3] = np.diag([1.0, -1.0, -1.0])  # flange z down
+        T0[:3, 3] = T_rack[:3, 3] + T_rack[:3, 0] * 0.12  # on the rack, 0.27 m from the tool
+        T0[2, 3] += w.config.tool_geometry.peg_length_m + 0.004  # peg tips 4 mm above the top
+        w.reset(_q_for_flange(w, T0))
+        w.step(20)
+        assert np.linalg.norm(w.ft_raw_ft()[:3]) == pytest.approx(_payload_mass(w.config) * GRAVITY_M_S2, rel=0.02)
+        _drive_down(w, T0, 0.008)  # 4 mm into the rack
+        f = np.linalg.norm(w.ft_raw_ft()[:3] - w._payload_weight_ft()[:3])
+        tips_z = [w.link_pose_b(f"peg{j}")[2, 3] for j in range(3)]
+        assert f > 20.0, f
+        assert min(tips_z) > T_rack[2, 3] - 0.002, tips_z  # stopped at the top, within the margin
+
+
 def test_aligned_pegs_enter_the_holes_when_the_arm_drives_them(world):
     w = world
     T0 = _start(w, lateral_m=0.0, height_m=0.001)
