@@ -106,6 +106,13 @@ def daemon_factory() -> Iterator:
             pass
 
 
+@pytest.fixture(scope="session")
+def daemon_starter():  # noqa: ANN201
+    """:func:`start_daemon` itself, for a module's own daemon with its own arguments (the
+    module stops it)."""
+    return start_daemon
+
+
 @pytest.fixture(scope="module")
 def rt_daemon() -> Iterator[DaemonProcess]:
     """A realtime daemon on simulated hardware, camera off (one per test module)."""
