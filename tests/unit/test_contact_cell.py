@@ -158,6 +158,35 @@ def test_a_peg_far_from_every_hole_lands_on_the_face(cell, offset_mm):
         assert r.final_wrench_ft[2] < -30.0, (ep, r)  # the 40 N push shows as -Fz
 
 
+@pytest.mark.parametrize("direction_deg", [0.0, 45.0, 68.8, 90.0])
+def test_a_peg_driven_sideways_into_the_tool_stops_at_its_side(direction_deg):
+    """The face strips are blocks down to the holes' depth, so their ends are the tool's side
+    there too: a peg 5 mm below the face top, driven towards the axis from 65 mm out, stops
+    with its surface at the face radius (45 mm)."""
+    c = ContactCell(tool_geometry=ONE_PEG)
+    try:
+        G = c.goal_flange_pose_cell(0)  # mated: the one peg on the hole's axis, the tool's centre
+        L = c.geometry.peg_length_m
+        a = math.radians(direction_deg)
+        u = np.array([math.cos(a), math.sin(a), 0.0])
+
+        def pose(r):
+            T = G.copy()
+            T[:3, 3] = G[:3, 3] - G[:3, 2] * (L - 0.005) + u * r
+            return T
+
+        c.reset_flange(pose(0.065), frame="cell")
+        for k in range(1, 151):  # 30 mm inwards in 0.3 s
+            c.set_flange_command(pose(0.065 - 0.03 * k / 150), frame="cell")
+            w = c.step_physics(2)
+        r = float((c.flange_pose_cell()[:3, 3] - G[:3, 3]) @ u)
+        edge = GEOM.face_radius_m + GEOM.peg_diameter_m / 2
+        assert edge - 0.0005 < r < edge + 0.0015, r
+        assert np.linalg.norm(w[:2]) > 20.0, w  # pushing against the side
+    finally:
+        c.close()
+
+
 def test_face_boxes_cover_the_face_outside_the_rings_and_never_reach_into_them():
     holes = [(0.03, 0.0), (-0.015, 0.026), (-0.015, -0.026)]
     boxes = face_boxes(GEOM, holes)
