@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import socket
 import time
 from collections.abc import Iterator
 
@@ -46,7 +47,9 @@ def _loopback_host() -> str:
 @pytest.fixture(scope="module")
 def hil(daemon_starter) -> Iterator:  # noqa: ANN001
     host = _loopback_host()
-    port = 20000 + random.Random(time.monotonic_ns()).randint(0, 20000)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:  # a free port for the simulator
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     d = daemon_starter("--hardware", "hil", "--hil-spawn", "--no-camera", "--ur-host", host,
                        "--hil-endpoint", f"tcp/127.0.0.1:{port}", robot_id="hilcontact", config_text=CONFIG)
     yield d
