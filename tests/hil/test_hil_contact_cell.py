@@ -1,6 +1,7 @@
 """Hardware-in-the-loop against insertion-grade contact: ``pdlor daemon --hardware hil
---hil-spawn`` whose simulator hosts the millimetre contact cell (``[sim] contact_cell = true``
-in the config the daemon hands to ``pdlor sim robot``). The real drivers do the work: ur_rtde
+--hil-spawn --config configs/hil_contact_cell.toml``, whose simulator hosts the millimetre
+contact cell (``[sim] contact_cell = true`` in the config the daemon hands to ``pdlor sim
+robot``). The real drivers do the work: ur_rtde
 moves the arm through the simulated controller, the ATI CAN driver reads the cell's contact
 force as gauge counts over CAN frames.
 
@@ -17,24 +18,15 @@ import random
 import socket
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
 
-CONFIG = """
-[hardware]
-# the shared 2-core CI machine stalls processes for 100+ ms at times
-ft_max_stale_s = 0.5
-
-[hardware.hil]
-sim_id = "hil-contact"
-connect_timeout_s = 20.0
-
-[sim]
-contact_cell = true
-"""
+CONFIG = (Path(__file__).resolve().parents[2] / "configs" / "hil_contact_cell.toml").read_text()
+"""The shipped config: ``[sim] contact_cell = true`` (and a staleness limit for a shared machine)."""
 TOOL = 1  # the middle tool flange
 
 
