@@ -16,14 +16,26 @@ explain lost its CPU below the kernel.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 import threading
 import time
+from collections.abc import Iterator
 
 import numpy as np
 from _daemon import Daemon, wake_text
 
 from pdlor.client import RobotClient
+
+
+@contextlib.contextmanager
+def _client_on(cpus: list[int] | None) -> Iterator[None]:
+    """Run this process's threads made from here on (the client's Zenoh session) on ``cpus``:
+    after the daemon started, so that it keeps every CPU to choose its loop's from."""
+    if cpus:
+        os.sched_setaffinity(0, set(cpus))
+    yield
 
 
 def main() -> None:
@@ -39,6 +51,10 @@ def main() -> None:
                    help="a second client queries info at this rate (a monitoring tool); 0: no second client")
     p.add_argument("--cpu-wake-latency-us", type=int, default=None,
                    help="daemon cpu_wake_latency_us (default: the daemon's, 0: idle CPUs poll; -1: leave alone)")
+    p.add_argument("--loop-cpu", type=int, default=None,
+                   help="daemon loop_cpu: its loop on this CPU alone, its other threads on the others")
+    p.add_argument("--client-cpus", type=int, nargs="+", default=None, metavar="CPU",
+                   help="run this process (the streaming client) on these CPUs (e.g. off the loop's)")
     a = p.parse_args()
     n = int(a.duration_s * a.rate_hz * 1.2) + 1000
     cfg = f"[daemon]\nstats_window = {n}\nspin_s = {a.spin_s}\n" + ("[sim]\ncamera_width_px = 320\ncamera_height_px = 240\n" if a.camera else "")
@@ -48,7 +64,10 @@ def main() -> None:
         args.append("--no-camera")
     if a.cpu_wake_latency_us is not None:
         args += ["--cpu-wake-latency-us", str(a.cpu_wake_latency_us)]
-    with Daemon(*args, config_text=cfg) as d, RobotClient.connect(d.robot_id, [d.endpoint]) as c:
+    if a.loop_cpu is not None:
+        args += ["--loop-cpu", str(a.loop_cpu)]
+    with Daemon(*args, config_text=cfg) as d, _client_on(a.client_cpus), \
+            RobotClient.connect(d.robot_id, [d.endpoint]) as c:
         c.wait_state()
         if a.mode == "admittance":
             c.select_controller("admittance")
@@ -93,6 +112,10 @@ def main() -> None:
           f"(client commands at 50 Hz), camera {'on (node process)' if a.camera else 'off'}, {a.duration_s:g} s"
           + (f", a second client answered {n_info} info queries" if a.info_hz > 0 else ""))
     print(f"  {wake_text(info)}")
+    lc = info.get("loop_cpu") or {}
+    if lc.get("requested", -1) >= 0:
+        print(f"  loop thread on CPU {lc.get('loop_thread')}, the daemon's other threads on {lc.get('others')}, "
+              f"this client on {sorted(os.sched_getaffinity(0))}")
     print(f"  ticks {ticks} ({ticks / a.duration_s:.1f}/s), samples in stats {L['samples']}")
     print(f"  period p50 {L['period_p50_us']:.0f} us  p99 {L['period_p99_us']:.0f} us  max {L['period_max_us']:.0f} us")
     print(f"  work   p50 {L['work_p50_us']:.0f} us  p99 {L['work_p99_us']:.0f} us  (budget {1e6 / a.rate_hz:.0f} us)")

@@ -31,6 +31,7 @@ run floor_pingpong "$PY" bench/bench_zenoh_pingpong.py
 run loop_sleep     "$PY" bench/bench_loop.py --duration-s 20
 run loop_spin      "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002
 run loop_position  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --mode position
+run loop_spin_pinned "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --loop-cpu 1 --client-cpus 0
 run loop_info      "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --info-hz 10
 run loop_camera    "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 --camera
 run roundtrip      "$PY" bench/bench_roundtrip.py

@@ -96,6 +96,11 @@ class DaemonConfig:
     """Realtime: run the control loop thread under SCHED_FIFO at this priority (1-99; Linux,
     needs CAP_SYS_NICE or root). 0 = normal scheduling. On a loaded machine this is what keeps
     the 500 Hz period; a failure to set it is logged and the loop runs normally."""
+    loop_cpu: int = -1
+    """Run the control loop (realtime or lockstep) on this CPU alone and keep the daemon's
+    other threads and child processes (Zenoh's, the camera's, a spawned simulator) on the
+    others (Linux ``sched_setaffinity``; the CPU must be one this process may use). The usual
+    companion of an isolated CPU (``isolcpus``) on a real cell. -1: no pinning."""
     lockstep_spin_s: float = 0.002
     """Lockstep: after each reply, busy-wait this long for the next step request (s) instead
     of sleeping: a client that asks again within it (a policy that computes its action in
@@ -133,6 +138,8 @@ class DaemonConfig:
             raise ConfigError("lockstep_spin_s must be in [0, 1]")
         if not 0 <= self.rt_priority <= 99:
             raise ConfigError("rt_priority must be in [0, 99] (0: normal scheduling)")
+        if type(self.loop_cpu) is not int or not -1 <= self.loop_cpu <= 4095:
+            raise ConfigError("loop_cpu must be an integer CPU number, or -1 (no pinning)")
         if type(self.cpu_wake_latency_us) is not int or not -1 <= self.cpu_wake_latency_us <= 1_000_000:
             raise ConfigError("cpu_wake_latency_us must be an integer in [-1, 1000000] (-1: leave it alone)")
         if not self.listen and not self.connect:
@@ -468,6 +475,7 @@ class Daemon:
         self._cmd_sub: Any = None
         self._sink: ZenohSink | None = None
         self.loop: ControlLoop | None = None
+        self._loop_cpus: dict[str, Any] | None = None  # loop_cpu: what was pinned where
         self.stats = LoopStats(cfg.stats_window)
         self.cmd_latency = LoopStats(4096)
         """Command latency, client stamp -> the daemon takes the command (realtime: from Zenoh's
@@ -489,6 +497,7 @@ class Daemon:
     # ------------------------------------------------------------------ set-up
     def open(self) -> None:
         c = self.cfg
+        self._reserve_loop_cpu()  # first: every thread and child made from here on avoids it
         if c.hardware in ("real", "hil"):
             from pdlor.hardware import build_device_hardware
 
@@ -588,6 +597,59 @@ class Daemon:
             except Exception as e:  # noqa: BLE001
                 log.warning("closing hardware: %s", e)
             self._hw = None
+
+    def _reserve_loop_cpu(self) -> None:
+        """``loop_cpu``: move this (main) thread, and so every thread and process it creates
+        from now on, off the loop's CPU; :meth:`_pin_loop_thread` puts the loop on it."""
+        cpu = self.cfg.loop_cpu
+        if cpu < 0:
+            return
+        if not hasattr(os, "sched_setaffinity"):
+            raise ConfigError("loop_cpu needs Linux (sched_setaffinity)")
+        allowed = os.sched_getaffinity(0)
+        if cpu not in allowed:
+            raise ConfigError(f"loop_cpu {cpu}: not a CPU this process may run on (allowed: {sorted(allowed)})")
+        others = allowed - {cpu}
+        if not others:
+            log.warning("loop_cpu %d is the only CPU this process may use: nothing to keep off it", cpu)
+        self._loop_cpus = {"requested": cpu, "others": sorted(others or allowed), "loop_thread": None,
+                           "threads_moved": 0}
+        if others:
+            os.sched_setaffinity(0, others)
+            self._keep_off_loop_cpu()  # the threads that exist already (e.g. a BLAS pool made at import)
+
+    def _keep_off_loop_cpu(self, loop_tid: int | None = None) -> None:
+        """Move every thread of this process but the loop's off ``loop_cpu``. A thread inherits
+        its creator's CPUs, and Zenoh starts some of its threads lazily, from whichever thread
+        first needs them (the loop's, for a put): the loop calls this about once a second."""
+        lc = self._loop_cpus
+        if lc is None:
+            return
+        cpu, others = self.cfg.loop_cpu, set(lc["others"])
+        if cpu in others:
+            return  # the only CPU there is
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            return
+        for tid in tids:
+            if tid == loop_tid:
+                continue
+            try:
+                if cpu in os.sched_getaffinity(tid):
+                    os.sched_setaffinity(tid, others)
+                    lc["threads_moved"] += 1
+            except OSError:  # ended meanwhile
+                pass
+
+    def _pin_loop_thread(self) -> int | None:
+        """Called on the loop's thread as it starts: run it on ``loop_cpu`` alone. Returns its
+        native thread id (None without ``loop_cpu``)."""
+        if self._loop_cpus is None:
+            return None
+        os.sched_setaffinity(0, {self.cfg.loop_cpu})
+        self._loop_cpus["loop_thread"] = sorted(os.sched_getaffinity(0))
+        return threading.get_native_id()
 
     def request_stop(self, *_: object) -> None:
         self._stop.set()
@@ -730,6 +792,7 @@ class Daemon:
         out["lockstep"] = self.lockstep_stats.summary() if self.lockstep else None
         sched = self._loop_sched
         out["loop_thread"] = sched.snapshot() if sched is not None else None
+        out["loop_cpu"] = dict(self._loop_cpus) if self._loop_cpus is not None else {"requested": -1}
         wake = self._cpu_wake
         out["cpu_wake_latency"] = (wake.status() if wake is not None else
                                    {"requested_us": c.cpu_wake_latency_us, "held": False, "error": None})
@@ -881,6 +944,8 @@ class Daemon:
         # out of the collector's reach, so a full collection never scans it inside a tick.
         gc.collect()
         gc.freeze()
+        loop_tid = self._pin_loop_thread()
+        next_sweep = clock() + 0.2
         if self.cfg.rt_priority > 0:
             try:  # Linux: the native id names this thread only (Zenoh's threads keep their policy)
                 os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO,
@@ -914,6 +979,9 @@ class Daemon:
                 if end > deadline + period:
                     deadline = end  # re-anchor: no burst of catch-up ticks
             last_start, last_sched = start, at_start
+            if loop_tid is not None and end > next_sweep:
+                self._keep_off_loop_cpu(loop_tid)
+                next_sweep = clock() + 1.0
             # (after a re-anchor the deadline is now: no sleep, no spin, but frames still go
             # out and an overdue info query is answered, however overloaded the loop is)
             self._wait_until(deadline, clock)
@@ -1011,8 +1079,10 @@ class Daemon:
     def _run_lockstep(self) -> None:
         gc.collect()
         gc.freeze()  # as in realtime: long-lived objects out of the collector's scans
+        loop_tid = self._pin_loop_thread()
         wake = self._hold_cpu_wake_latency()
         clock = time.monotonic
+        next_sweep = clock() + 0.2
         stats = self.lockstep_stats
         try:
             while True:
@@ -1037,6 +1107,9 @@ class Daemon:
                     log.info("step reply: %s", e)
                 del query  # the last reference: Zenoh sends the query's final now
                 stats.replied(clock() - built)
+                if loop_tid is not None and built > next_sweep:
+                    self._keep_off_loop_cpu(loop_tid)  # after the reply: not on the client's clock
+                    next_sweep = clock() + 1.0
         finally:
             if wake is not None:
                 wake.close()
@@ -1146,6 +1219,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, help="control rate (default 500)")
     p.add_argument("--rt-priority", type=int, metavar="N",
                    help="realtime: SCHED_FIFO priority 1-99 for the control loop thread (default 0: off)")
+    p.add_argument("--loop-cpu", type=int, metavar="N",
+                   help="run the control loop on CPU N alone, the daemon's other threads on the others "
+                        "(default -1: no pinning)")
     p.add_argument("--cpu-wake-latency-us", type=int, metavar="US",
                    help="hold every CPU's wake-up latency at US microseconds while running "
                         "(PM QoS; 0 = idle CPUs poll; -1 = leave alone; default 0)")
@@ -1227,6 +1303,8 @@ def config_from_args(args: argparse.Namespace) -> DaemonFile:
         over["rate_hz"] = args.rate_hz
     if args.rt_priority is not None:
         over["rt_priority"] = args.rt_priority
+    if args.loop_cpu is not None:
+        over["loop_cpu"] = args.loop_cpu
     if args.cpu_wake_latency_us is not None:
         over["cpu_wake_latency_us"] = args.cpu_wake_latency_us
     if args.lockstep_spin_s is not None:

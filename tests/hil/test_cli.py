@@ -45,3 +45,57 @@ def test_client_cli_info_state_move(rt_daemon) -> None:
 def test_client_cli_without_daemon_says_so(tcp_port) -> None:
     r = _pdlor("client", "--robot-id", "ghost", "--connect", f"tcp/127.0.0.1:{tcp_port}", "--timeout-s", "1", "info")
     assert r.returncode == 1 and "no pdlor daemon for robot 'ghost'" in r.stderr
+
+
+def _cpus_of_threads(pid: int) -> dict[int, set[int]]:
+    """Thread id -> the CPUs it may run on, as the kernel says (Linux)."""
+    import os
+
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(tid)] = os.sched_getaffinity(int(tid))
+        except OSError:
+            pass  # ended meanwhile
+    return out
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "sched_getaffinity") or len(__import__("os").sched_getaffinity(0)) < 2,
+                    reason="CPU pinning needs Linux and at least two CPUs")
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_loop_cpu_runs_the_loop_alone_on_its_cpu(daemon_factory, clock) -> None:
+    import os
+
+    cpu = min(os.sched_getaffinity(0))
+    d = daemon_factory("--hardware", "fake", "--no-camera", "--clock", clock, "--loop-cpu", str(cpu), robot_id="pinned")
+    with d.client() as c:
+        if clock == "lockstep":
+            c.step(1)
+        else:
+            c.wait_state()
+        lc = c.info()["loop_cpu"]
+    assert lc["requested"] == cpu and lc["loop_thread"] == [cpu]
+    assert cpu not in lc["others"]
+    # Zenoh starts some threads lazily from the loop's (they inherit its CPU): the loop moves
+    # them off about once a second
+    import time
+
+    deadline = time.monotonic() + 5.0
+    while True:
+        threads = _cpus_of_threads(d.proc.pid)
+        others = {tid: cpus for tid, cpus in threads.items() if tid != d.proc.pid}
+        if all(cpu not in cpus for cpus in others.values()) or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+        if clock == "lockstep":
+            with d.client() as c:  # lockstep: the loop runs (and looks) as it serves steps
+                c.step(1)
+    assert threads[d.proc.pid] == {cpu}  # the loop runs on the main thread
+    assert len(others) >= 3 and all(cpu not in cpus for cpus in others.values()), others  # Zenoh's among them
+
+
+def test_a_loop_cpu_this_process_may_not_use_is_refused(tcp_port) -> None:
+    r = _pdlor("daemon", "--hardware", "fake", "--no-camera", "--listen", f"tcp/127.0.0.1:{tcp_port}",
+               "--loop-cpu", "4095", timeout=60.0)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "loop_cpu 4095" in r.stderr and ("may run on" in r.stderr or "needs Linux" in r.stderr), r.stderr[-2000:]

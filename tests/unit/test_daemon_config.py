@@ -32,6 +32,8 @@ def test_example_config_loads() -> None:
     ("[daemon]\ncpu_wake_latency_us = 1.5\n", "cpu_wake_latency_us"),
     ("[daemon]\nlockstep_spin_s = -0.001\n", "lockstep_spin_s"),
     ("[daemon]\nlockstep_spin_s = 2.0\n", "lockstep_spin_s"),
+    ("[daemon]\nloop_cpu = -2\n", "loop_cpu"),
+    ("[daemon]\nloop_cpu = 1.0\n", "loop_cpu"),
 ])
 def test_bad_config_is_rejected(tmp_path: Path, text: str, match: str) -> None:
     p = tmp_path / "d.toml"
@@ -43,10 +45,11 @@ def test_bad_config_is_rejected(tmp_path: Path, text: str, match: str) -> None:
 def test_command_line_overrides_the_file() -> None:
     args = build_parser().parse_args(["--config", str(EXAMPLE), "--clock", "lockstep", "--robot-id", "left",
                                       "--listen", "tcp/127.0.0.1:7500", "--no-camera", "--cpu-wake-latency-us", "-1",
-                                      "--lockstep-spin-s", "0"])
+                                      "--lockstep-spin-s", "0", "--loop-cpu", "1"])
     f = config_from_args(args)
     assert f.daemon.clock == "lockstep" and f.daemon.robot_id == "left" and f.daemon.cpu_wake_latency_us == -1
     assert f.daemon.lockstep_spin_s == 0.0 and DaemonConfig().lockstep_spin_s == 0.002
+    assert f.daemon.loop_cpu == 1 and DaemonConfig().loop_cpu == -1
     assert f.daemon.listen == ("tcp/127.0.0.1:7500",) and f.daemon.camera is False
     assert DaemonConfig().listen == ("tcp/127.0.0.1:7447",)
 
