@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -49,8 +51,6 @@ def test_client_cli_without_daemon_says_so(tcp_port) -> None:
 
 def _cpus_of_threads(pid: int) -> dict[int, set[int]]:
     """Thread id -> the CPUs it may run on, as the kernel says (Linux)."""
-    import os
-
     out = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
@@ -60,12 +60,12 @@ def _cpus_of_threads(pid: int) -> dict[int, set[int]]:
     return out
 
 
-@pytest.mark.skipif(not hasattr(__import__("os"), "sched_getaffinity") or len(__import__("os").sched_getaffinity(0)) < 2,
-                    reason="CPU pinning needs Linux and at least two CPUs")
+_TWO_CPUS = hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) >= 2
+
+
+@pytest.mark.skipif(not _TWO_CPUS, reason="pinning the loop needs Linux and a second CPU for the other threads")
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])
 def test_loop_cpu_runs_the_loop_alone_on_its_cpu(daemon_factory, clock) -> None:
-    import os
-
     cpu = min(os.sched_getaffinity(0))
     d = daemon_factory("--hardware", "fake", "--no-camera", "--clock", clock, "--loop-cpu", str(cpu), robot_id="pinned")
     with d.client() as c:
@@ -78,8 +78,6 @@ def test_loop_cpu_runs_the_loop_alone_on_its_cpu(daemon_factory, clock) -> None:
     assert cpu not in lc["others"]
     # Zenoh starts some threads lazily from the loop's (they inherit its CPU): the loop moves
     # them off about once a second
-    import time
-
     deadline = time.monotonic() + 5.0
     while True:
         threads = _cpus_of_threads(d.proc.pid)

@@ -82,8 +82,7 @@ def _settled(c):  # noqa: ANN001, ANN202
 
 
 def test_aligned_pegs_enter_the_holes_through_the_real_drivers(hil, geometry) -> None:  # noqa: ANN001
-    _, _, _, kin = geometry
-    T_mate = geometry[0]
+    T_mate, _, _, kin = geometry
     with hil.client(timeout_s=10.0) as c:
         c.wait_state()
         c.move_pose(_tool0_for(geometry, 0.002), 0.1, 0.5, wait=True, timeout_s=30.0)
