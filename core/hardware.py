@@ -214,7 +214,8 @@ def live_counters(devs: DeviceSet) -> dict[str, Any]:
         out["ft_polls"] = ft.polls
         out["ft_poll_timeouts"] = ft.timeouts
         ft = ft.inner
-    for name in ("frames_unknown_id", "frames_wrong_length", "frames_unexpected", "status_warnings"):
+    for name in ("frames_unknown_id", "frames_wrong_length", "frames_unexpected", "frames_other", "late_answers",
+                 "status_warnings"):
         if hasattr(ft, name):
             out[f"ft_{name}"] = getattr(ft, name)
     cam = devs.camera

@@ -10,10 +10,15 @@ Frames it does not expect (other ids, wrong lengths, late answers) are counted a
 never uses its own frames (the Set Active Calibration request and echo are identical): frames
 that python-can marks ``is_rx=False`` are skipped.
 
-Limit of the protocol: answers carry no sequence number. Late answers that are already queued
-when the next poll starts are drained and counted, but a pair that arrives late *after* the
-next request went out is indistinguishable from the fresh answer, so the sample after a timeout
-can be one poll period old.
+Limit of the protocol: answers carry no sequence number, so a late answer to a poll that timed
+out cannot be told from the fresh answer to the next poll by its content. The driver keeps count
+of the polls that timed out instead: before the next request goes out it drains the answers
+already queued and then waits, up to ``read_timeout_s``, for the rest of the late answers
+(discarded and counted in :attr:`AtiCanForceTorque.late_answers`); polls whose answers still have
+not come are taken as lost. A sample is therefore never the answer to an earlier poll unless
+that answer came more than twice ``read_timeout_s`` late, and a sensor that answers late every
+time gives a timeout every time, not samples that fall further and further behind. The price:
+the first read after a timeout can take up to twice ``read_timeout_s``.
 
 Units: the returned :class:`~pdlor.drivers.base.Wrench` is in N and N*m in frame ``ft_sensor``,
 whatever units the calibration uses (converted here, at the driver edge).
@@ -21,6 +26,9 @@ whatever units the calibration uses (converted here, at the driver edge).
 
 from __future__ import annotations
 
+import logging
+import math
+import numbers
 import threading
 import time
 from dataclasses import dataclass, field
@@ -41,6 +49,8 @@ from pdlor.errors import (
 )
 
 AXES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
+
+log = logging.getLogger(__name__)
 
 
 class AtiSensorFault(ProtocolError):
@@ -94,16 +104,28 @@ class AtiCanConfig:
     """Torque unit code to assume on firmware < 3.7; required then."""
 
     def __post_init__(self) -> None:
+        for name in ("base_id", "calibration_slot", "bias_samples", "critical_status_mask"):
+            v = getattr(self, name)
+            if not _is_int(v):
+                raise ConfigError(f"{name} must be an integer, got {v!r}")
+        for name in ("legacy_force_unit_code", "legacy_torque_unit_code", "bitrate"):
+            v = getattr(self, name)
+            if v is not None and not _is_int(v):
+                raise ConfigError(f"{name} must be an integer or None, got {v!r}")
         if not 0 <= self.base_id <= codec.MAX_BASE_ID:
             raise ConfigError(f"base_id must be 0..0x7F, got {self.base_id:#x}")
         if not 0 <= self.calibration_slot < codec.N_CAL_SLOTS:
             raise ConfigError(f"calibration_slot must be 0..15, got {self.calibration_slot}")
         for name in ("read_timeout_s", "startup_step_timeout_s"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} must be > 0, got {v}")
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
         if self.bias_samples < 1:
             raise ConfigError(f"bias_samples must be >= 1, got {self.bias_samples}")
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -130,7 +152,11 @@ class AtiCanForceTorque(ForceTorqueSensor):
     ``can.Bus(config.interface, config.channel, ...)`` in :meth:`configure` (closed on
     shutdown). Counters of ignored frames: :attr:`frames_unknown_id` (ids outside this
     sensor's block), :attr:`frames_wrong_length`, :attr:`frames_unexpected` (right id and
-    length but not the answer awaited, e.g. late answers of a timed-out poll).
+    length but not the answer awaited, e.g. late answers of a timed-out poll),
+    :attr:`frames_other` (bus error frames, remote frames, CAN FD frames: the board speaks
+    classic CAN only); :attr:`late_answers` counts the Read SG answers discarded because their
+    poll had already timed out. The first frame of each ignored kind is logged as a warning,
+    later ones at debug level.
     """
 
     def __init__(self, config: AtiCanConfig | None = None, bus: Any = None, name: str = "ati_ft",
@@ -160,6 +186,11 @@ class AtiCanForceTorque(ForceTorqueSensor):
         self.frames_unknown_id = 0
         self.frames_wrong_length = 0
         self.frames_unexpected = 0
+        self.frames_other = 0
+        self.late_answers = 0
+        self._unanswered_polls = 0
+        """Read SG polls that timed out and whose answers may still arrive."""
+        self._logged: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -226,6 +257,10 @@ class AtiCanForceTorque(ForceTorqueSensor):
         if not np.all(np.isfinite(matrix)) or np.any(np.all(matrix == 0, axis=1)):
             raise ProtocolError(f"{self.name}: calibration matrix of slot {slot} is invalid "
                                 f"(NaN/inf or an all-zero row):\n{matrix}")
+        if np.linalg.matrix_rank(matrix.astype(np.float64)) < 6:
+            raise ProtocolError(f"{self.name}: calibration matrix of slot {slot} is singular (rank "
+                                f"{np.linalg.matrix_rank(matrix.astype(np.float64))}): six axes need six "
+                                f"independent rows:\n{matrix}")
         if fw[:2] >= codec.FIRMWARE_COUNTS_PER_UNIT:
             cpf, cpt = codec.decode_counts_per_unit(
                 self._transact("read counts per unit", Opcode.READ_COUNTS_PER_UNIT, b"",
@@ -253,31 +288,85 @@ class AtiCanForceTorque(ForceTorqueSensor):
     def _message(self, op: int, data: bytes) -> Any:
         return self._msg_cls(arbitration_id=self._ids[op], data=data, is_extended_id=False)
 
-    def _drain(self) -> None:
-        bus = self._bus
+    def _recv(self, timeout_s: float, step: str) -> Any:
+        import can
+
+        try:
+            return self._bus.recv(timeout_s)
+        except (can.CanError, OSError) as e:
+            raise NotConnectedError(f"{self.name}: {step}: CAN receive failed: {e}") from e
+
+    def _drop(self, kind: str, msg: Any, why: str) -> None:
+        """Log an ignored frame: the first of each kind as a warning, the rest at debug level."""
+        level = logging.DEBUG if kind in self._logged else logging.WARNING
+        self._logged.add(kind)
+        if log.isEnabledFor(level):
+            log.log(level, "%s: ignored %s frame id %#05x data %s: %s%s", self.name, kind, msg.arbitration_id,
+                    bytes(msg.data).hex(), why, "" if level == logging.DEBUG else " (later ones at debug level)")
+
+    def _drain(self, step: str) -> None:
+        """Take what is queued (late answers, junk) before a new request, for at most
+        ``read_timeout_s`` (a flood does not hold the request back for ever)."""
+        deadline = time.perf_counter() + self.config.read_timeout_s
         while True:
-            msg = bus.recv(0.0)
+            msg = self._recv(0.0, step)
             if msg is None:
                 return
-            if self._classify(msg) is not None:
+            op = self._classify(msg)
+            if op is not None:
                 self.frames_unexpected += 1  # e.g. a late answer to a poll that timed out
+                self._drop("unexpected", msg, "no request waits for it (late answer?)")
+                if op == Opcode.READ_SG_2 and self._unanswered_polls > 0:
+                    self._unanswered_polls -= 1
+                    self.late_answers += 1
+            if time.perf_counter() > deadline:
+                return
+
+    def _await_late_answers(self, step: str) -> None:
+        """Polls timed out earlier: wait up to ``read_timeout_s`` for their late answers and
+        discard them; polls still unanswered then are taken as lost."""
+        deadline = time.perf_counter() + self.config.read_timeout_s
+        while self._unanswered_polls > 0:
+            remaining = deadline - time.perf_counter()
+            msg = self._recv(remaining, step) if remaining > 0 else None
+            if msg is None:
+                log.debug("%s: %d timed-out poll(s) never answered: taken as lost", self.name,
+                          self._unanswered_polls)
+                self._unanswered_polls = 0
+                return
+            op = self._classify(msg)
+            if op is None:
+                continue
+            self.frames_unexpected += 1
+            if op == Opcode.READ_SG_2:
+                self._unanswered_polls -= 1
+                self.late_answers += 1
+                self._drop("late answer", msg, "answer to a poll that had timed out, discarded")
 
     def _classify(self, msg: Any) -> int | None:
         """The opcode of a frame that belongs to this sensor and has a valid answer length;
         None (and a counter bump) otherwise."""
-        if not msg.is_rx or msg.is_error_frame or msg.is_remote_frame:
-            return None  # own frame echoed by the interface, or a bus error frame
+        if not msg.is_rx:
+            return None  # own frame echoed by the interface
+        if msg.is_error_frame or msg.is_remote_frame or getattr(msg, "is_fd", False):
+            self.frames_other += 1
+            kind = "error" if msg.is_error_frame else ("remote" if msg.is_remote_frame else "CAN FD")
+            self._drop(kind, msg, "not a classic CAN data frame")
+            return None
         aid = msg.arbitration_id
         if msg.is_extended_id or not self._id_lo <= aid <= self._id_hi:
             self.frames_unknown_id += 1
+            self._drop("foreign", msg, f"not on this sensor's ids {self._id_lo:#05x}..{self._id_hi:#05x}")
             return None
         op = aid & 0xF
         want = codec.RESPONSE_DLC.get(op)  # type: ignore[call-overload]
         if want is None:
             self.frames_unknown_id += 1
+            self._drop("foreign", msg, f"opcode {op:#x} has no answer")
             return None
         if msg.dlc != want or len(msg.data) != want:
             self.frames_wrong_length += 1
+            self._drop("wrong length", msg, f"dlc {msg.dlc}, {len(msg.data)} bytes; the answer has {want}")
             return None
         return op
 
@@ -289,27 +378,35 @@ class AtiCanForceTorque(ForceTorqueSensor):
         except can.CanError as e:
             raise NotConnectedError(f"{self.name}: {step}: CAN send failed: {e}") from e
 
+    def _rejected(self) -> int:
+        return self.frames_wrong_length + self.frames_unexpected + self.frames_other
+
     def _collect(self, expect: list[int], t0: float, timeout_s: float, step: str) -> list[bytes]:
         """Receive the answers on ``expect`` opcodes, in order, within ``timeout_s`` of ``t0``
         (perf_counter seconds)."""
         deadline = t0 + timeout_s
-        bus = self._bus
         out: list[bytes] = []
         i = 0
+        rejected0 = self._rejected()
         while i < len(expect):
             remaining = deadline - time.perf_counter()
-            msg = bus.recv(remaining) if remaining > 0 else None
+            msg = self._recv(remaining, step) if remaining > 0 else None
             if msg is None:
                 self.timeouts += 1
                 ms = 1000.0 * timeout_s
+                n_bad = self._rejected() - rejected0
+                hint = (f"{n_bad} frame(s) on this sensor's ids came but were rejected (wrong length, "
+                        "out of order or not classic CAN: see the frames_* counters)" if n_bad else
+                        f"sensor powered? base id {self.config.base_id:#x}? bit rate?")
                 raise DeviceTimeoutError(
                     f"{self.name}: {step}: no answer on id {self._ids[expect[i]]:#05x} within "
-                    f"{ms:.0f} ms (sensor powered? base id {self.config.base_id:#x}? bit rate?)")
+                    f"{ms:.0f} ms ({hint})")
             op = self._classify(msg)
             if op is None:
                 continue
             if op != expect[i]:
                 self.frames_unexpected += 1
+                self._drop("unexpected", msg, f"waiting for opcode {expect[i]:#x}")
                 if op == expect[0] and i > 0:
                     out.clear()  # a fresh first frame: restart the multi-frame answer
                     i = 0
@@ -322,7 +419,7 @@ class AtiCanForceTorque(ForceTorqueSensor):
     def _transact(self, step: str, op: int, data: bytes, expect: list[int]) -> list[bytes]:
         with self._lock:
             self._require_bus(step)
-            self._drain()
+            self._drain(step)
             self._send(self._message(op, data), step)
             return self._collect(expect, time.perf_counter(), self.config.startup_step_timeout_s,
                                  f"step '{step}'")
@@ -337,10 +434,16 @@ class AtiCanForceTorque(ForceTorqueSensor):
         """One Read SG transaction; checks status and saturation; returns gauges sg0..sg5."""
         with self._lock:
             self._require_bus(step)
-            self._drain()
+            self._drain(step)
+            if self._unanswered_polls > 0:
+                self._await_late_answers(step)
             t0 = time.perf_counter()
             self._send(self._read_sg_msg, step)
-            a, b = self._collect([Opcode.READ_SG, Opcode.READ_SG_2], t0, timeout_s, step)
+            try:
+                a, b = self._collect([Opcode.READ_SG, Opcode.READ_SG_2], t0, timeout_s, step)
+            except DeviceTimeoutError:
+                self._unanswered_polls += 1
+                raise
             self.polls += 1
         status, sg = codec.decode_sg_answer(a, b)
         self.last_status = status
@@ -373,6 +476,10 @@ class AtiCanForceTorque(ForceTorqueSensor):
         self._require_readable()
         sg = self._poll_gauges(self.config.read_timeout_s)
         w = self._m_si @ (sg - self._bias)
+        if not math.isfinite(float(w @ w)):
+            self.faults += 1
+            raise ProtocolError(f"{self.name}: the calibration turns gauges {sg.tolist()} into a non-finite "
+                                f"or absurd wrench {w.tolist()}: check the calibration matrix")
         return Wrench(self._clock.now_s(), w[:3], w[3:], "ft_sensor")
 
     def zero(self) -> None:

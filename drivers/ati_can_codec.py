@@ -21,6 +21,7 @@ frames.
 from __future__ import annotations
 
 import enum
+import numbers
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pdlor import units
-from pdlor.errors import ProtocolError
+from pdlor.errors import LimitViolation, ProtocolError
 
 DEFAULT_BASE_ID = 0x20
 """Factory base id (SW2-1 ON restores it): the sensor answers on 0x200-0x20F."""
@@ -216,9 +217,13 @@ def _check_len(what: str, data: bytes | bytearray, n: int) -> None:
 
 
 def _check_u8(what: str, value: int, lo: int, hi: int) -> int:
+    """``value`` as an int in ``lo..hi``; anything else (a float, a bool, out of range) raises
+    LimitViolation (a ValueError): an argument is never truncated into another request."""
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool):
+        raise LimitViolation(f"ATI {what}: must be an integer, got {value!r}")
     v = int(value)
     if not lo <= v <= hi:
-        raise ValueError(f"ATI {what}: {value} outside {lo}..{hi}")
+        raise LimitViolation(f"ATI {what}: {value} outside {lo}..{hi}")
     return v
 
 
@@ -267,10 +272,12 @@ def encode_set_base_id(base_id: int) -> bytes:
 
 
 def baud_code(bitrate: int) -> int:
-    """Divisor code d for ``bitrate`` = 2 Mbit/s / (d + 1); non-exact rates raise ValueError."""
+    """Divisor code d for ``bitrate`` = 2 Mbit/s / (d + 1); non-exact rates raise LimitViolation."""
+    if not isinstance(bitrate, numbers.Integral) or isinstance(bitrate, bool) or bitrate <= 0:
+        raise LimitViolation(f"bit rate must be a positive integer (bit/s), got {bitrate!r}")
     d, rem = divmod(2_000_000, int(bitrate))
     if rem or not 1 <= d <= 256:
-        raise ValueError(f"bit rate {bitrate} is not 2 Mbit/s divided by an integer 1..256")
+        raise LimitViolation(f"bit rate {bitrate} is not 2 Mbit/s divided by an integer 1..256")
     return d - 1
 
 
@@ -357,11 +364,13 @@ def encode_serial(serial: str) -> bytes:
 
 
 def decode_serial(data: bytes | bytearray) -> str:
+    """The serial: printable ASCII, NUL (or space) padded at the end; control characters, or a
+    NUL before the last character, are refused (they end up in logs and in the info reply)."""
     _check_len("serial answer", data, 8)
-    try:
-        return bytes(data).rstrip(b"\0 ").decode("ascii")
-    except UnicodeDecodeError as e:
-        raise ProtocolError(f"ATI serial answer is not ASCII: {bytes(data).hex()}") from e
+    b = bytes(data).rstrip(b"\0 ")
+    if not all(0x20 <= c <= 0x7E for c in b):
+        raise ProtocolError(f"ATI serial answer is not printable ASCII: {bytes(data).hex()}")
+    return b.decode("ascii")
 
 
 def encode_calibration_echo(slot: int) -> bytes:

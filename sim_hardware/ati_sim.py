@@ -18,14 +18,17 @@ know the opcode). Unknown opcodes and requests of the wrong length are ignored (
 Fault injection: :attr:`status_bits` (OR-ed into every status word; bit 15 is added
 automatically), :meth:`force_gauge` (e.g. a saturated gauge), :meth:`drop_answers`,
 :attr:`silent` (stop answering), :attr:`answer_delay_s`, :meth:`inject_before_answer` (junk
-frames on the bus in the middle of a transaction).
+frames on the bus in the middle of a transaction), :attr:`answers_reversed` (multi-frame answers
+sent last frame first).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
+import numbers
 import signal
 import sys
 import threading
@@ -38,6 +41,9 @@ import numpy as np
 
 from pdlor.drivers import ati_can_codec as codec
 from pdlor.drivers.ati_can_codec import Opcode
+from pdlor.errors import LimitViolation, ProtocolError
+
+log = logging.getLogger(__name__)
 
 WrenchSource = Callable[[], np.ndarray]
 """Returns the wrench on the sensor ``[fx, fy, fz, tx, ty, tz]`` in N and N*m, frame
@@ -143,6 +149,8 @@ class SimAtiNetCanOem:
         """Injected status bits, OR-ed into every Read SG answer."""
         self.silent = False
         """True: the board stops answering (but still receives)."""
+        self.answers_reversed = False
+        """True: multi-frame answers go out last frame first (a board or gateway that reorders)."""
         self.answer_delay_s = 0.0
         self._forced: dict[int, int] = {}
         self._drop = 0
@@ -153,6 +161,9 @@ class SimAtiNetCanOem:
         self._thread: threading.Thread | None = None
         self.requests = 0
         self.bad_requests = 0
+        self.handler_errors = 0
+        """Requests that failed inside the board (e.g. a non-finite wrench from the source):
+        logged, not answered; the board keeps serving."""
         self.polls = 0
         self.resets = 0
 
@@ -160,6 +171,12 @@ class SimAtiNetCanOem:
 
     def force_gauge(self, index: int, counts: int | None) -> None:
         """Pin gauge ``index`` to ``counts`` (e.g. 32767 = saturated); None releases it."""
+        if isinstance(index, bool) or not isinstance(index, numbers.Integral) or not 0 <= index < codec.N_GAUGES:
+            raise LimitViolation(f"force_gauge: index must be 0..5, got {index!r}")
+        if counts is not None and (isinstance(counts, bool) or not isinstance(counts, numbers.Integral)
+                                   or not codec.GAUGE_MIN <= counts <= codec.GAUGE_MAX):
+            raise LimitViolation(f"force_gauge: counts must be an integer in {codec.GAUGE_MIN}..{codec.GAUGE_MAX} "
+                                 f"(what a 16-bit gauge can read), got {counts!r}")
         with self._lock:
             if counts is None:
                 self._forced.pop(index, None)
@@ -202,6 +219,8 @@ class SimAtiNetCanOem:
         status = self.status_bits
         cal = self.calibrations.get(self.slot)
         w = np.asarray(self.wrench_source(), dtype=np.float64).reshape(6)
+        if not np.all(np.isfinite(w)):
+            raise ProtocolError(f"wrench source returned a non-finite wrench {w.tolist()}")
         if cal is None:
             status |= codec.Status.BAD_ACTIVE_CALIBRATION
             sg = self.gauge_offset_counts.copy()
@@ -227,6 +246,8 @@ class SimAtiNetCanOem:
         if self.answer_delay_s > 0:
             time.sleep(self.answer_delay_s)
         Msg = self._can.Message
+        if self.answers_reversed:
+            frames = frames[::-1]
         msgs = [Msg(arbitration_id=aid, data=data, is_extended_id=False) for aid, data in junk + frames]
         burst = getattr(self.bus, "send_burst", None)
         if burst is not None and len(msgs) > 1:
@@ -236,9 +257,18 @@ class SimAtiNetCanOem:
                 self.bus.send(msg)
 
     def handle(self, msg: Any) -> None:
-        """React to one received frame."""
-        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-            return
+        """React to one received frame. Never raises: a request that fails inside the board is
+        logged and counted (:attr:`handler_errors`), and left unanswered."""
+        try:
+            self._handle(msg)
+        except Exception as e:  # noqa: BLE001 - the board's receive thread must survive anything
+            self.handler_errors += 1
+            log.warning("simulated ATI board: request id %#x left unanswered: %s: %s",
+                        getattr(msg, "arbitration_id", -1), type(e).__name__, e)
+
+    def _handle(self, msg: Any) -> None:
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or getattr(msg, "is_fd", False):
+            return  # the board speaks classic CAN data frames only
         base, op = msg.arbitration_id >> 4, msg.arbitration_id & 0xF
         if base != self.base_id:
             return
@@ -248,7 +278,7 @@ class SimAtiNetCanOem:
             self.bad_requests += 1
             return
         want = codec.REQUEST_DLC.get(op)
-        if want is None or len(msg.data) != want:
+        if want is None or len(msg.data) != want or msg.dlc != want:
             self.bad_requests += 1  # an answer-only id, or a malformed request
             return
         self.requests += 1
@@ -312,10 +342,10 @@ class SimAtiNetCanOem:
         while not self._stop.is_set():
             try:
                 msg = bus.recv(0.05)
-            except self._can.CanError:
-                if self._stop.is_set():
-                    return
-                raise
+            except self._can.CanError as e:
+                if not self._stop.is_set():
+                    log.error("simulated ATI board: the bus failed, the board stops answering: %s", e)
+                return
             if msg is not None and msg.is_rx:
                 self.handle(msg)
 

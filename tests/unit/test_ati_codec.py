@@ -125,3 +125,23 @@ def test_float32_roundtrip_of_arbitrary_matrix_row():
     row = rng.normal(0, 1e4, 6).astype(np.float32).tolist()
     parts = c.encode_matrix_row(row)
     assert struct.unpack(">ff", parts[1]) == tuple(row[2:4])
+
+
+def test_a_serial_with_control_characters_or_an_inner_nul_is_refused():
+    assert c.decode_serial(b"FT 12345") == "FT 12345"
+    assert c.decode_serial(bytes(8)) == ""  # a board without a serial programmed
+    for bad in (b"F\x00\x1b[2J\x07\x00", b"FT\x0012345", b"FT\n12345", b"FT\x7f12345"):
+        with pytest.raises(ProtocolError, match="printable"):
+            c.decode_serial(bad)
+
+
+def test_request_arguments_must_be_integers_in_range():
+    from pdlor.errors import LimitViolation
+
+    for bad in (1.5, 1.0, True, "1", None):
+        with pytest.raises(LimitViolation, match="integer"):
+            c.encode_read_diag_adc_request(bad)
+    assert c.encode_set_base_id(np.int64(0x21)) == b"\x21"
+    for bad in (0, -1, 2.0e6, 3_000_000):
+        with pytest.raises(LimitViolation):
+            c.baud_code(bad)

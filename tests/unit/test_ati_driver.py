@@ -332,3 +332,149 @@ def test_config_from_toml_mapping():
     assert cfg.base_id == 0x21 and cfg.bus_options["connect"] == ["tcp/127.0.0.1:7450"]
     with pytest.raises(ConfigError, match="read_timeout"):
         from_mapping(AtiCanConfig, {"read_timeout": 0.01})
+
+
+EXACT = {"gauge_offset_counts": np.zeros(6), "noise_counts_std": 0.0}
+"""A board without gauge offsets or noise: the reading is the source's wrench."""
+
+
+class Counting:
+    """Wrench source whose Fx is the number of samples the board has taken (N)."""
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def __call__(self) -> np.ndarray:
+        self.k += 1
+        return np.array([float(self.k), 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("rig", [EXACT], indirect=True)
+def test_a_sensor_that_answers_late_every_time_never_yields_an_earlier_polls_sample(rig):
+    """Answers come 15 ms after each request, the deadline is 10 ms. Without bookkeeping
+    every late pair is taken as the next poll's answer and the samples fall further behind
+    (245 polls after 3 s); here a sample, when one comes, is the answer to the latest poll."""
+    sim, make, _ = rig
+    counting = Counting()
+    sim.wrench_source = counting
+    d = make(cfg(read_timeout_s=0.010))
+    d.configure()
+    sim.answer_delay_s = 0.015
+    ok = 0
+    for _ in range(40):
+        try:
+            w = d.read()
+        except DeviceTimeoutError:
+            continue
+        ok += 1
+        sent = d.polls + d.timeouts  # Read SG requests sent so far, the start-up's included
+        assert w.force_n[0] == pytest.approx(sent, abs=0.5), "a sample answered an earlier poll"
+    assert d.timeouts > 20  # the sensor is too slow for the deadline: it says so
+    assert d.late_answers >= d.timeouts - 2 - ok  # late pairs were recognised and discarded
+    sim.answer_delay_s = 0.0
+    w = d.read()  # back in time: the next read is the fresh sample
+    assert w.force_n[0] == pytest.approx(d.polls + d.timeouts, abs=0.5)
+
+
+@pytest.mark.parametrize("rig", [EXACT], indirect=True)
+def test_a_lost_answer_costs_one_timeout_not_a_chain_of_them(rig):
+    sim, make, _ = rig
+    counting = Counting()
+    sim.wrench_source = counting
+    d = make(cfg(read_timeout_s=0.05))
+    d.configure()
+    sim.drop_answers(1)
+    with pytest.raises(DeviceTimeoutError):
+        d.read()
+    for _ in range(5):  # every later answer is taken for what it is
+        w = d.read()
+        assert w.force_n[0] == pytest.approx(d.polls + d.timeouts, abs=0.5)
+    assert d.timeouts == 1 and d.late_answers == 0
+
+
+def test_the_simulated_board_survives_a_non_finite_wrench_and_answers_again(rig):
+    sim, make, cell = rig
+    d = make(cfg(read_timeout_s=0.05))
+    d.configure()
+    cell.w = np.array([np.nan, 0, 0, 0, 0, 0])
+    with pytest.raises(DeviceTimeoutError):
+        d.read()  # the board cannot sample a NaN: no answer, logged and counted
+    assert sim.handler_errors == 1
+    cell.w = LOAD.copy()
+    d.zero()
+    cell.w = np.zeros(6)
+    assert np.all(np.abs(d.read().as_array() + LOAD) <= one_count_tolerance(d))
+    assert d.read_diagnostic_adc(0) >= 0  # other opcodes too
+
+
+def test_the_simulated_board_refuses_gauge_values_a_16_bit_gauge_cannot_read(rig):
+    from pdlor.errors import LimitViolation
+
+    sim, _, _ = rig
+    for bad in (40000, -40000, 1.5, True):
+        with pytest.raises(LimitViolation):
+            sim.force_gauge(0, bad)
+    with pytest.raises(LimitViolation):
+        sim.force_gauge(6, 0)
+    sim.force_gauge(np.int64(1), np.int64(codec.GAUGE_MAX))  # numpy integers are integers
+
+
+def test_a_bus_closed_under_the_driver_is_a_typed_error(rig):
+    from pdlor.errors import NotConnectedError
+
+    sim, make, _ = rig
+    bus = make.bus()
+    d = AtiCanForceTorque(cfg(), bus=bus)
+    d.configure()
+    bus.shutdown()
+    with pytest.raises(NotConnectedError):
+        d.read()
+
+
+def test_fd_error_and_remote_frames_are_counted_and_ignored(rig):
+    sim, make, cell = rig
+    d = make()
+    d.configure()
+    d.zero()
+    other = make.bus()
+    base = codec.can_id(codec.DEFAULT_BASE_ID, 0)
+    other.send(can.Message(arbitration_id=base, data=bytes(8), is_extended_id=False, is_fd=True))
+    other.send(can.Message(arbitration_id=base, is_extended_id=False, is_remote_frame=True, dlc=8))
+    other.send(can.Message(arbitration_id=base, is_error_frame=True))
+    time.sleep(0.05)
+    cell.w = LOAD.copy()
+    assert np.all(np.abs(d.read().as_array() - LOAD) <= one_count_tolerance(d))
+    assert d.frames_other == 3
+
+
+def test_a_timeout_with_rejected_answers_says_so(rig):
+    sim, make, cell = rig
+    d = make(cfg(read_timeout_s=0.05))
+    d.configure()
+    sim.answers_reversed = True  # second half first: the first half then waits for ever
+    with pytest.raises(DeviceTimeoutError, match="came but were rejected"):
+        d.read()
+    sim.answers_reversed = False
+    sim.silent = True
+    with pytest.raises(DeviceTimeoutError, match="sensor powered"):
+        d.read()
+
+
+def test_integer_settings_must_be_integers():
+    for kw in ({"base_id": 32.0}, {"base_id": -1.5}, {"calibration_slot": 1.5}, {"bias_samples": 2.5},
+               {"read_timeout_s": float("inf")}, {"read_timeout_s": "0.1"}, {"base_id": True}):
+        with pytest.raises(ConfigError):
+            AtiCanConfig(**kw)
+
+
+def test_maintenance_arguments_are_never_truncated(rig):
+    from pdlor.errors import LimitViolation
+
+    sim, make, _ = rig
+    d = make()
+    d.configure()
+    for call, arg in ((d.write_base_id, 1.5), (d.read_diagnostic_adc, 1.9), (d.write_bitrate, 0),
+                      (d.write_bitrate, 1_000_000.0)):
+        with pytest.raises(LimitViolation):
+            call(arg)
+    assert sim.pending_base_id is None
