@@ -207,7 +207,8 @@ class PolledForceTorque(ForceTorqueSensor):
 
 
 def live_counters(devs: DeviceSet) -> dict[str, Any]:
-    """Driver counters for the daemon's info reply (F/T polls and timeouts, camera drops)."""
+    """Driver counters for the daemon's info reply (F/T polls and timeouts, the UR watchdog's
+    kicks, camera drops)."""
     out: dict[str, Any] = {}
     ft = devs.ft
     if isinstance(ft, PolledForceTorque):
@@ -218,6 +219,8 @@ def live_counters(devs: DeviceSet) -> dict[str, Any]:
                  "status_warnings"):
         if hasattr(ft, name):
             out[f"ft_{name}"] = getattr(ft, name)
+    if hasattr(devs.arm, "watchdog_kicks"):
+        out["arm_watchdog_kicks"] = devs.arm.watchdog_kicks  # the UR's RTDE watchdog is being fed
     cam = devs.camera
     for name in ("frames_dropped", "framesets_incomplete"):
         if cam is not None and hasattr(cam, name):

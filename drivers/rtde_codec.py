@@ -167,7 +167,9 @@ _INPUT_FIXED: dict[str, str] = {
     "external_force_torque": "VECTOR6D",
 }
 
-_REGISTER = re.compile(r"^(input|output)_(int|double|bit)_register_(\d+)$")
+# The index as the controller spells it: no leading zeros (``input_int_register_00`` is not a
+# name, so it can never be a second spelling of a register that another client owns).
+_REGISTER = re.compile(r"^(input|output)_(int|double|bit)_register_(0|[1-9][0-9]{0,2})$")
 _REGISTER_TYPES = {"int": "INT32", "double": "DOUBLE", "bit": "BOOL"}
 
 # Version gates (first version with the field), per controller generation. A field absent here
@@ -445,6 +447,9 @@ class Recipe:
             fmt.append(f)
             widths.append(w)
         self.struct = struct.Struct("".join(fmt))
+        if HEADER_SIZE + self.struct.size > MAX_PACKAGE_SIZE:
+            raise ProtocolError(f"recipe of {len(self.names)} fields needs {HEADER_SIZE + self.struct.size} "
+                                f"bytes per data package, over RTDE's {MAX_PACKAGE_SIZE}")
         self.widths = tuple(widths)
         self._bools = tuple(i for i, t in enumerate(self.types) if t == "BOOL")
         self._header = HEADER.pack(HEADER_SIZE + self.struct.size, PackageType.DATA_PACKAGE)

@@ -32,6 +32,7 @@ configurable.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -56,6 +57,8 @@ from pdlor.errors import (
     SafetyStop,
 )
 from pdlor.geometry import Pose, matrix_to_rotvec, rotvec_to_matrix
+
+log = logging.getLogger(__name__)
 
 UR_JOINT_SPEED_MAX_RAD_S = 3.14
 UR_JOINT_ACCEL_MAX_RAD_S2 = 40.0
@@ -88,6 +91,12 @@ class Ur10RtdeConfig:
     """Use RTDE registers 24..47 (leave 0..23 to a fieldbus/PLC)."""
     stop_on_deactivate_decel_rad_s2: float = 4.0
     """Deceleration of the stop issued on deactivate."""
+    watchdog_min_frequency_hz: float = 10.0
+    """The controller's RTDE watchdog (ur_rtde ``setWatchdog``), armed on activate: if the
+    driver stops writing for longer than ``1 / watchdog_min_frequency_hz`` (its process died or
+    hung, the link broke), the controller stops the control script and the arm. Without it a UR
+    keeps executing the last command, a speedJ included. Every command feeds it, and so does
+    every :meth:`Ur10RtdeArm.read` (the control loop reads each tick). 0 disables it."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.frequency_hz <= 500.0:
@@ -100,6 +109,10 @@ class Ur10RtdeConfig:
             raise ConfigError(f"servo_gain must be in [100, 2000], got {self.servo_gain}")
         if len(self.tcp_offset) != 6 or not all(math.isfinite(v) for v in self.tcp_offset):
             raise ConfigError(f"tcp_offset must be 6 finite numbers, got {self.tcp_offset}")
+        w = self.watchdog_min_frequency_hz
+        if not (math.isfinite(w) and (w == 0.0 or 0.0 < w <= self.frequency_hz)):
+            raise ConfigError(f"watchdog_min_frequency_hz must be 0 (off) or in (0, frequency_hz = "
+                              f"{self.frequency_hz:g}], got {w}")
 
 
 def _pose_matrix(p: list[float] | np.ndarray) -> np.ndarray:
@@ -150,6 +163,12 @@ class Ur10RtdeArm(Arm):
         self.config = config or Ur10RtdeConfig()
         self._rx: Any = None
         self._ctl: Any = None
+        self._kick_every_s = (0.25 / self.config.watchdog_min_frequency_hz
+                              if self.config.watchdog_min_frequency_hz > 0.0 else math.inf)
+        self._last_kick = -math.inf
+        self._recovering = False
+        self._watchdog_armed = False
+        self.watchdog_kicks = 0
         self._T_tool0_tcp = _pose_matrix(list(self.config.tcp_offset))
         self._T_tcp_tool0 = np.linalg.inv(self._T_tool0_tcp)
 
@@ -193,6 +212,32 @@ class Ur10RtdeArm(Arm):
         self._ctl = ctl
         if not self._call(ctl.setTcp, list(cfg.tcp_offset)):
             self._fail("setTcp")
+        self._watchdog_armed = False  # armed by the first read or command (the loop may start later)
+
+    def _feed_watchdog(self) -> None:
+        """Arm the controller's watchdog on the first call after activate (or recover) that
+        finds the control script running, then kick it at four times its minimum rate (a no-op
+        in between). Never raises: a read must not fail because of the watchdog."""
+        ctl = self._ctl
+        if ctl is None or self._recovering or self._kick_every_s == math.inf:
+            return
+        now = time.monotonic()
+        if self._watchdog_armed and now - self._last_kick < self._kick_every_s:
+            return
+        self._last_kick = now
+        try:
+            if not ctl.isProgramRunning():
+                return  # no script (stopped, protective stop): nothing to guard
+            if not self._watchdog_armed:
+                f = self.config.watchdog_min_frequency_hz
+                self._watchdog_armed = bool(ctl.setWatchdog(f))
+                if not self._watchdog_armed:
+                    log.warning("%s: the controller did not take setWatchdog(%g Hz)", self.name, f)
+            else:
+                ctl.kickWatchdog()
+                self.watchdog_kicks += 1
+        except RuntimeError as e:  # the link broke: the next command says so
+            log.debug("%s: watchdog: %s", self.name, e)
 
     def _on_deactivate(self) -> None:
         ctl, self._ctl = self._ctl, None
@@ -227,6 +272,7 @@ class Ur10RtdeArm(Arm):
         """Latest state from the RTDE stream; ``tcp_pose_b`` is ``T_base_tool0``."""
         self._require_readable()
         rx = self._receiver()
+        self._feed_watchdog()
         T_tcp = _pose_matrix(rx.getActualTCPPose())
         pose = Pose.from_matrix(T_tcp @ self._T_tcp_tool0, "base", "tool0")
         return ArmState(
@@ -258,6 +304,8 @@ class Ur10RtdeArm(Arm):
         ctl = self._ctl
         if ctl is None or not ctl.isConnected():
             raise NotConnectedError(f"{self.name}: RTDE control connection to {self.config.host} lost")
+        if not self._watchdog_armed:
+            self._feed_watchdog()
         return ctl
 
     @staticmethod
@@ -373,6 +421,13 @@ class Ur10RtdeArm(Arm):
         """After a protective stop: unlock it through the dashboard and restart the control
         script. Raises SafetyStop if the controller refuses (e.g. within 5 s of the stop)."""
         self._require_active("recover")
+        self._recovering = True  # the loop's reads keep off the control link meanwhile
+        try:
+            self._recover()
+        finally:
+            self._recovering = False
+
+    def _recover(self) -> None:
         import dashboard_client
 
         dash = dashboard_client.DashboardClient(self.config.host)
@@ -403,3 +458,4 @@ class Ur10RtdeArm(Arm):
                     raise NotConnectedError(f"{self.name}: the control script did not restart within 5 s")
                 time.sleep(0.01)
         self._call(ctl.setTcp, list(self.config.tcp_offset))
+        self._watchdog_armed = False  # a new script starts without one: the next read arms it

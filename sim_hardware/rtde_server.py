@@ -116,6 +116,9 @@ class ServerStats:
     unknown_packages: int = 0
     refused_requests: int = 0
     in_use_refusals: int = 0
+    handler_errors: int = 0
+    """Requests that failed inside the server (a bug, logged with its traceback): the
+    connection is closed, the server keeps serving the others."""
     last_drop_reason: str = ""
 
 
@@ -271,7 +274,15 @@ class RtdeServer(ThreadedTcpServer):
                 if not data:
                     break
                 for ptype, payload in reader.feed(data):
-                    self._handle(conn, ptype, payload)
+                    try:
+                        self._handle(conn, ptype, payload)
+                    except (ProtocolError, OSError):
+                        raise
+                    except Exception:  # noqa: BLE001 - one bad request must not kill the thread unseen
+                        self.stats.handler_errors += 1
+                        log.exception("rtde %s: package type %d (%d bytes) failed in the server; closing "
+                                      "this connection", conn.peer, ptype, len(payload))
+                        return
         except ProtocolError as e:
             log.warning("rtde %s: unframeable stream, closing: %s", conn.peer, e)
         except OSError:
@@ -334,17 +345,24 @@ class RtdeServer(ThreadedTcpServer):
         types = [rc.output_field_type(n, version) or rc.NOT_FOUND for n in names]
         if not names or rc.NOT_FOUND in types:
             self.stats.refused_requests += 1
-            conn.send(rc.encode_setup_reply(P, 0, types))
+            self._send_setup_reply(conn, P, 0, types)
+            return
+        try:
+            recipe = rc.Recipe(1, tuple(names), tuple(types))
+        except ProtocolError as e:
+            self.stats.refused_requests += 1
+            log.warning("rtde %s: output setup refused: %s", conn.peer, e)
+            self._send_setup_reply(conn, P, 0, types)
             return
         if not (math.isfinite(freq) and 0.0 < freq <= self.max_frequency_hz):
             freq = self.max_frequency_hz
         was_streaming = conn.streaming
         if was_streaming:
             self._stop_stream(conn)
-        conn.output = rc.Recipe(1, tuple(names), tuple(types))
+        conn.output = recipe
         conn.output_getters = compile_output_getters(names, types)
         conn.frequency_hz = freq
-        conn.send(rc.encode_setup_reply(P, 1, types))
+        self._send_setup_reply(conn, P, 1, types)
         if was_streaming:
             self._start_stream(conn)
 
@@ -365,26 +383,42 @@ class RtdeServer(ThreadedTcpServer):
                 else:
                     types.append(t)
             ok = bool(names) and rc.NOT_FOUND not in types and rc.IN_USE not in types
+            recipe = None
+            why = ""
+            rid = conn.next_input_id
+            if ok and rid > 255:
+                ok, why = False, "all 255 input recipe ids of this connection are used"
             if ok:
+                try:
+                    recipe = rc.Recipe(rid, tuple(names), tuple(types))
+                except ProtocolError as e:
+                    ok, why = False, str(e)
+            if ok:  # claim the fields only for a recipe that is granted
                 now = time.monotonic()
                 for n in names:
                     self._owners[n] = conn
                     self._claimed_at[n] = now
                     conn.owned.add(n)
-        if not ok:
+        if not ok or recipe is None:
             self.stats.refused_requests += 1
             if rc.IN_USE in types:
                 self.stats.in_use_refusals += 1
-            conn.send(rc.encode_setup_reply(P, 0, types))
+            if why:
+                log.warning("rtde %s: input setup refused: %s", conn.peer, why)
+            self._send_setup_reply(conn, P, 0, types)
             return
-        rid = conn.next_input_id
         conn.next_input_id += 1
-        if rid > 255:
-            conn.send(rc.encode_setup_reply(P, 0, types))
-            return
-        recipe = rc.Recipe(rid, tuple(names), tuple(types))
         conn.inputs[rid] = _InputRecipe(recipe, compile_input_setters(names))
-        conn.send(rc.encode_setup_reply(P, rid, types))
+        self._send_setup_reply(conn, P, rid, types)
+
+    def _send_setup_reply(self, conn: _Connection, ptype: int, rid: int, types: list[str]) -> None:
+        """The reply, or (when the types of a huge request do not fit one package) a refusal
+        without types."""
+        try:
+            reply = rc.encode_setup_reply(ptype, rid, types)
+        except ProtocolError:
+            reply = rc.encode_setup_reply(ptype, 0, [])
+        conn.send(reply)
 
     def _drop(self, conn: _Connection, reason: str) -> None:
         self.stats.dropped_data_packages += 1

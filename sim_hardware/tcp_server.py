@@ -3,17 +3,36 @@
 Shared by the simulated UR controller's servers (dashboard 29999, script port 30003, RTDE
 30004). Subclasses implement :meth:`ThreadedTcpServer._serve`; the base tracks every open
 socket so :meth:`stop` can close them all, and closes each one when ``_serve`` returns.
+
+The listener survives what a hostile or careless client can do to it: a failed ``accept``
+(out of file descriptors, a connection reset before it was taken) is logged and retried after
+a short pause instead of ending the accept thread, and at most ``max_connections`` connections
+are served at once (more are closed as soon as they are accepted, logged and counted in
+``refused_connections``), so one client cannot use up the process's file descriptors.
 """
 
 from __future__ import annotations
 
+import errno
+import logging
 import socket
 import threading
+import time
+
+log = logging.getLogger(__name__)
+
+_TRANSIENT_ACCEPT_ERRORS = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM,
+                                      errno.ECONNABORTED, errno.EPROTO, errno.EPERM, errno.EAGAIN})
+"""accept() errors that say nothing about the listener itself: retry after a pause."""
 
 
 class ThreadedTcpServer:
     backlog = 8
     thread_name = "tcp"
+    max_connections = 64
+    """Connections served at once; more are closed on accept (a UR serves a handful)."""
+    accept_retry_s = 0.05
+    """Pause after a failed accept before the next try."""
 
     def __init__(self, host: str, port: int) -> None:
         self.host = host
@@ -23,6 +42,8 @@ class ThreadedTcpServer:
         self._threads: list[threading.Thread] = []
         self._socks: set[socket.socket] = set()
         self._lock = threading.Lock()
+        self.refused_connections = 0
+        self.accept_errors = 0
 
     def start(self) -> None:
         """Bind (port 0 picks a free one; ``self.port`` then holds it) and start accepting."""
@@ -63,10 +84,26 @@ class ThreadedTcpServer:
         while self._running:
             try:
                 sock, addr = self._listener.accept()
-            except OSError:
-                return
+            except OSError as e:
+                if not self._running or e.errno not in _TRANSIENT_ACCEPT_ERRORS:
+                    return  # the listener was closed (stop) or is broken
+                self.accept_errors += 1
+                if self.accept_errors <= 10 or self.accept_errors % 1000 == 0:
+                    log.warning("%s:%d: accept failed (%s), retrying in %.0f ms", self.thread_name, self.port,
+                                e, 1000 * self.accept_retry_s)
+                time.sleep(self.accept_retry_s)
+                continue
             with self._lock:
-                self._socks.add(sock)
+                full = len(self._socks) >= self.max_connections
+                if not full:
+                    self._socks.add(sock)
+            if full:
+                self.refused_connections += 1
+                if self.refused_connections <= 10 or self.refused_connections % 1000 == 0:
+                    log.warning("%s:%d: refused a connection from %s:%d: %d connections open already",
+                                self.thread_name, self.port, addr[0], addr[1], self.max_connections)
+                _close(sock)
+                continue
             t = threading.Thread(target=self._run_connection, args=(sock, addr),
                                  name=f"{self.thread_name}-conn", daemon=True)
             self._threads = [x for x in self._threads if x.is_alive()] + [t]

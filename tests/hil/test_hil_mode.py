@@ -222,7 +222,10 @@ def test_state_matches_the_physics_and_a_move_goes_through_rtde(cell: Cell, trut
         np.testing.assert_allclose(c.state().q_rad, target, atol=3e-3)
         # tool0 pose reported over RTDE agrees with the physics' tool0
         np.testing.assert_allclose(c.state().tcp_pose_b[:3], truth.arm.tcp_pose_b[:3], atol=2e-3)  # type: ignore[union-attr]
-        assert c.info()["counters"]["device_faults"] == 0
+        info = c.info()
+        assert info["counters"]["device_faults"] == 0
+        # the loop's reads feed the controller's RTDE watchdog: a dead daemon stops the arm
+        assert info["hardware_counters"]["arm_watchdog_kicks"] > 0
 
 
 def test_wrench_is_the_physics_reading_carried_by_can_frames(cell: Cell, truth: GroundTruth) -> None:

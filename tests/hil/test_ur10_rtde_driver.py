@@ -95,6 +95,13 @@ def test_lifecycle_read_and_command_gating(arm: Ur10RtdeArm) -> None:
     assert arm.read().q_rad.shape == (6,)
 
 
+def reading_for(arm: Ur10RtdeArm, seconds: float) -> None:
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        arm.read()
+        time.sleep(0.01)
+
+
 def test_move_joint_move_pose_and_stop(arm: Ur10RtdeArm) -> None:
     arm.activate()
     arm.move_joint(Q_HOME, 1.0, 2.0)
@@ -114,7 +121,7 @@ def test_move_joint_move_pose_and_stop(arm: Ur10RtdeArm) -> None:
         T2[:3, 3] = [3.0, 0.0, 0.0]
         arm.move_pose(Pose.from_matrix(T2, "base", "tool0"))
     arm.speed_joint(np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0)
-    time.sleep(0.4)
+    reading_for(arm, 0.4)  # as a control loop does (the reads feed the controller's watchdog)
     assert abs(arm.read().dq_rad_s[0] - 0.2) < 0.02
     arm.stop(3.0)
     wait_still(arm)
@@ -180,3 +187,44 @@ def test_dead_controller_raises_not_connected() -> None:
     arm2 = Ur10RtdeArm(Ur10RtdeConfig(host=host))
     with pytest.raises(NotConnectedError):
         arm2.configure()  # nobody listens there any more
+
+
+@pytest.mark.parametrize("watchdog_hz", [10.0, 0.0])
+def test_a_driver_that_goes_quiet_stops_the_arm_through_the_controllers_watchdog(sim, watchdog_hz) -> None:
+    """The driver's process hangs (or dies) in the middle of a speedJ: no more reads, no more
+    commands. With the watchdog (the default, 10 Hz) the controller stops the script and the
+    arm within a fraction of a second; without it the arm goes on turning, as a real UR does."""
+    import rtde_receive
+
+    _, host = sim
+    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host, watchdog_min_frequency_hz=watchdog_hz))
+    watcher = rtde_receive.RTDEReceiveInterface(host, 100.0)
+    try:
+        arm.activate()
+        arm.move_joint(Q_HOME, 1.0, 2.0)
+        wait_still(arm)
+        reading_for(arm, 0.3)  # reads alone keep the script alive
+        assert arm._ctl.isProgramRunning()
+        arm.speed_joint(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.2]), 2.0)
+        time.sleep(0.8)  # the driver goes quiet
+        dq5 = watcher.getActualQd()[5]
+        if watchdog_hz > 0.0:
+            assert abs(dq5) < 0.01, f"the arm still turns at {dq5:.3f} rad/s"
+            assert not arm._ctl.isProgramRunning()
+            with pytest.raises(NotConnectedError, match="not running"):
+                arm.servo_joint(Q_HOME)
+        else:
+            assert abs(dq5 - 0.2) < 0.02
+            arm.stop(4.0)
+            wait_still(arm)
+    finally:
+        watcher.disconnect()
+        arm.shutdown()
+
+
+def test_watchdog_setting_is_checked() -> None:
+    from pdlor.errors import ConfigError
+
+    for bad in (-1.0, float("nan"), 600.0):
+        with pytest.raises(ConfigError, match="watchdog_min_frequency_hz"):
+            Ur10RtdeConfig(watchdog_min_frequency_hz=bad)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import socket
 import struct
+import sys
 import time
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 
 from pdlor.drivers import rtde_codec as rc
 from pdlor.drivers.fake import FakeArm, FakeForceTorque
+from pdlor.sim_hardware.tcp_server import ThreadedTcpServer
 from pdlor.sim_hardware.ur10_controller import Ur10Controller, Ur10ControllerConfig
 from pdlor.sim_hardware.ur_dashboard import WELCOME
 from pdlor.sim_hardware.ur_script_emulator import _looks_complete, program_kind
@@ -237,3 +239,112 @@ def test_program_recognition() -> None:
     assert _looks_complete("def rtde_control():\n  while True:\n    sync()\n  end\nend\n")
     assert not _looks_complete("def rtde_control():\n  while True:\n    sync()\n  end\n")
     assert not _looks_complete("def rtde_control():\nend\ndef\n")
+
+
+def test_a_register_has_one_spelling_so_its_owner_keeps_it(ctrl) -> None:  # noqa: ANN001
+    """``input_int_register_00`` used to be accepted as register 0, past the IN_USE check of
+    the client that owns ``input_int_register_0``: it could stop that client's script."""
+    owner, intruder = rtde(ctrl), rtde(ctrl)
+    assert setup_inputs(owner, ["input_int_register_0"]) == (1, ["INT32"])
+    for alias in ("input_int_register_00", "input_int_register_000", "input_double_register_01",
+                  "input_int_register_" + "0" * 4400 + "1"):
+        rid, types = setup_inputs(intruder, [alias])
+        assert rid == 0 and types == ["NOT_FOUND"], alias
+    assert setup_inputs(intruder, ["input_bit_register_064"]) == (0, ["NOT_FOUND"])
+    assert setup_inputs(intruder, ["input_bit_register_64"]) == (1, ["BOOL"])
+    assert setup_inputs(intruder, ["input_int_register_0"]) == (0, ["IN_USE"])
+    assert ctrl.rtde.stats.handler_errors == 0
+    owner.close()
+    intruder.close()
+
+
+def test_a_recipe_too_big_for_one_package_is_refused_and_claims_nothing(ctrl) -> None:  # noqa: ANN001
+    cl, other = rtde(ctrl), rtde(ctrl)
+    refused = ctrl.rtde.stats.refused_requests
+    t, payload = cl.request(rc.encode_setup_outputs(500.0, ["actual_q"] * 1400))  # 67 kB a package
+    assert t == P.CONTROL_PACKAGE_SETUP_OUTPUTS and rc.decode_setup_reply(payload)[0] == 0
+    rid, _ = setup_inputs(cl, ["external_force_torque"] * 1366)
+    assert rid == 0
+    assert ctrl.rtde.stats.refused_requests == refused + 2
+    assert ctrl.rtde.stats.handler_errors == 0
+    assert cl.request(rc.encode_request_protocol_version(2))[1] == b"\x01"  # still served
+    assert setup_inputs(other, ["external_force_torque"]) == (1, ["VECTOR6D"])  # not claimed
+    cl.close()
+    other.close()
+
+
+def test_a_refused_256th_recipe_claims_nothing(ctrl) -> None:  # noqa: ANN001
+    cl, other = rtde(ctrl), rtde(ctrl)
+    for i in range(255):
+        assert setup_inputs(cl, ["input_int_register_5"])[0] == i + 1
+    assert setup_inputs(cl, ["input_int_register_6"]) == (0, ["INT32"])  # no id left
+    assert setup_inputs(other, ["input_int_register_6"]) == (1, ["INT32"])  # still free
+    cl.close()
+    other.close()
+
+
+class _Hello(ThreadedTcpServer):
+    """Says hello, then waits for the peer to go."""
+
+    def _serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        sock.sendall(b"hello\n")
+        sock.recv(1)
+
+
+def test_connections_beyond_the_cap_are_closed_and_counted() -> None:
+    srv = _Hello("127.0.0.1", 0)
+    srv.max_connections = 3
+    srv.start()
+    try:
+        socks = [socket.create_connection(("127.0.0.1", srv.port), timeout=5.0) for _ in range(5)]
+        got = [s.recv(16) for s in socks]
+        assert got[:3] == [b"hello\n"] * 3 and got[3:] == [b"", b""]
+        assert srv.refused_connections == 2
+        for s in socks:
+            s.close()
+        deadline = time.monotonic() + 3.0
+        while len(srv._socks) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=5.0) as s:
+            assert s.recv(16) == b"hello\n"  # room again once they left
+    finally:
+        srv.stop()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="needs /proc/self/fd and RLIMIT_NOFILE")
+def test_the_listener_survives_running_out_of_file_descriptors() -> None:
+    """A subprocess lowers its own descriptor limit until accept() fails with EMFILE; once
+    descriptors are free again, the server must accept and serve (it used to end its accept
+    thread on the first failure, leaving a port that takes connections and never answers)."""
+    import pathlib
+    import subprocess
+    import textwrap
+
+    code = textwrap.dedent("""
+        import os, resource, socket, time
+        from tests.unit.test_rtde_faults import _Hello
+        srv = _Hello("127.0.0.1", 0)
+        srv.start()
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 4, hard))
+        clients = []
+        for _ in range(8):
+            try:
+                clients.append(socket.create_connection(("127.0.0.1", srv.port), timeout=2.0))
+            except OSError:
+                break
+        time.sleep(0.3)
+        assert srv.accept_errors > 0, "accept never failed: the limit did not bite"
+        for c in clients:
+            c.close()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=5.0) as s:
+            s.settimeout(5.0)
+            assert s.recv(16) == b"hello\\n"
+        srv.stop()
+        print("served after", srv.accept_errors, "failed accepts")
+    """)
+    root = pathlib.Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "served after" in r.stdout
