@@ -19,6 +19,7 @@ pyrealsense2 is imported only in :meth:`configure`; if it is missing,
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -48,6 +49,10 @@ def intrinsics_from_rs(i: Any) -> CameraIntrinsics:
                             float(i.ppy), c[:5])  # type: ignore[arg-type]
 
 
+MAX_FRAME_TIMEOUT_S = 3600.0
+"""Longest frame deadline accepted (librealsense takes the timeout as 32-bit milliseconds)."""
+
+
 @dataclass(frozen=True)
 class RealSenseConfig:
     """Configuration of :class:`RealSenseD435i`."""
@@ -66,10 +71,15 @@ class RealSenseConfig:
     """Colour format requested from the camera (converted to RGB either way)."""
 
     def __post_init__(self) -> None:
-        if self.width <= 0 or self.height <= 0 or self.fps <= 0:
-            raise ConfigError(f"width, height, fps must be > 0, got {self.width}x{self.height}@{self.fps}")
-        if not self.frame_timeout_s > 0:
-            raise ConfigError(f"frame_timeout_s must be > 0, got {self.frame_timeout_s}")
+        for name in ("width", "height", "fps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v <= 0:
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+        t = self.frame_timeout_s
+        if isinstance(t, bool) or not isinstance(t, numbers.Real) or not (0.0 < t <= MAX_FRAME_TIMEOUT_S):
+            raise ConfigError(f"frame_timeout_s must be in (0, {MAX_FRAME_TIMEOUT_S:g}] s, got {t!r}")
+        if self.color_format not in ("rgb8", "bgr8"):
+            raise ConfigError(f"color_format must be 'rgb8' or 'bgr8', got {self.color_format!r}")
 
 
 class RealSenseD435i(RgbdCamera):

@@ -29,6 +29,8 @@ plane-and-box scene (:class:`PlaneBoxScene`) is provided for tests and demos.
 
 from __future__ import annotations
 
+import math
+import numbers
 import threading
 import time
 from collections.abc import Callable
@@ -38,8 +40,24 @@ import numpy as np
 
 from pdlor.drivers.base import CameraIntrinsics
 from pdlor.drivers.realsense import import_pyrealsense2
+from pdlor.errors import ConfigError, LimitViolation
 
 RenderFn = Callable[[], tuple[np.ndarray, np.ndarray]]
+
+
+def _check_intrinsics(name: str, intr: CameraIntrinsics) -> None:
+    """Refuse what the SDK cannot stream. librealsense 2.59's ``rs.align`` crashes the process
+    (SIGSEGV, heap corruption) or hangs on images whose pixel count is not a multiple of 8
+    (100x75, 10x10); every D435i mode is one, so such sizes are refused here, before a frame."""
+    w, h = intr.width, intr.height
+    if any(isinstance(v, bool) or not isinstance(v, numbers.Integral) or v <= 0 for v in (w, h)):
+        raise ConfigError(f"{name}: width and height must be positive integers, got {w!r} x {h!r}")
+    if (w * h) % 8:
+        raise ConfigError(f"{name}: {w}x{h} has {w * h} pixels, not a multiple of 8: librealsense's align "
+                          "crashes on such images (every D435i mode, e.g. 640x480 or 424x240, is one)")
+    vals = (intr.fx, intr.fy, intr.cx, intr.cy, *intr.coeffs)
+    if not all(math.isfinite(float(v)) for v in vals) or intr.fx <= 0 or intr.fy <= 0:
+        raise ConfigError(f"{name}: intrinsics must be finite with fx, fy > 0, got {intr}")
 
 
 def _scaled(base: CameraIntrinsics, width: int, height: int) -> CameraIntrinsics:
@@ -74,6 +92,22 @@ class D435iCameraModel:
     min_depth_m: float = 0.105
     """Closer returns are holes (D435 min-z at 640x480 is roughly 0.1-0.3 m)."""
     max_depth_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("color", "depth"):
+            _check_intrinsics(name, getattr(self, name))
+        T = np.asarray(self.T_color_depth, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]) \
+                or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise ConfigError(f"T_color_depth must be a finite 4x4 rigid transform, got\n{T}")
+        if not (isinstance(self.depth_unit_m, numbers.Real) and math.isfinite(self.depth_unit_m)
+                and 0.0 < self.depth_unit_m <= 0.01):
+            raise ConfigError(f"depth_unit_m must be in (0, 0.01] m per count, got {self.depth_unit_m!r}")
+        if isinstance(self.fps, bool) or not isinstance(self.fps, numbers.Integral) or not 0 < self.fps <= 300:
+            raise ConfigError(f"fps must be an integer in 1..300, got {self.fps!r}")
+        if not (math.isfinite(self.min_depth_m) and math.isfinite(self.max_depth_m)
+                and 0.0 <= self.min_depth_m < self.max_depth_m):
+            raise ConfigError(f"need 0 <= min_depth_m < max_depth_m, finite; got {self.min_depth_m}, {self.max_depth_m}")
 
     @classmethod
     def single_view(cls, intrinsics: CameraIntrinsics, fps: int = 30, depth_unit_m: float = 0.001) -> D435iCameraModel:
@@ -183,6 +217,13 @@ class SimRealSenseD435i:
     def __init__(self, render: RenderFn | None = None, model: D435iCameraModel | None = None,
                  depth_noise_m_per_m2: float = 0.001, hole_fraction: float = 0.005, seed: int = 0,
                  serial: str = "SIM435I01", queue_size: int = 1) -> None:
+        if isinstance(queue_size, bool) or not isinstance(queue_size, numbers.Integral) or queue_size < 1:
+            raise ConfigError(f"queue_size must be an integer >= 1 (0 never delivers a frame), got {queue_size!r}")
+        for name, v in (("depth_noise_m_per_m2", depth_noise_m_per_m2), ("hole_fraction", hole_fraction)):
+            if not (math.isfinite(float(v)) and v >= 0.0):
+                raise ConfigError(f"{name} must be finite and >= 0, got {v!r}")
+        if hole_fraction > 1.0:
+            raise ConfigError(f"hole_fraction must be <= 1, got {hole_fraction!r}")
         rs = self._rs = import_pyrealsense2()
         self.model = model or D435iCameraModel()
         self.render = render or PlaneBoxScene().renderer(self.model)
@@ -276,6 +317,8 @@ class SimRealSenseD435i:
 
     def skip(self, n: int = 1) -> None:
         """Lose ``n`` frames upstream (the numbers are used up, nothing is pushed)."""
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+            raise LimitViolation(f"skip: n must be an integer >= 0 (frame numbers only grow), got {n!r}")
         with self._lock:
             self.frame_number += int(n)
             self.frames_skipped += int(n)
@@ -284,6 +327,8 @@ class SimRealSenseD435i:
 
     def start_streaming(self, fps: float | None = None) -> SimRealSenseD435i:
         """Push frames from a background thread at ``fps`` (default: the model's)."""
+        if fps is not None and not (isinstance(fps, numbers.Real) and math.isfinite(fps) and 0.0 < fps <= 1000.0):
+            raise LimitViolation(f"start_streaming: fps must be in (0, 1000], got {fps!r}")
         if self._thread is None:
             period = 1.0 / (fps or self.model.fps)
             self._stop.clear()

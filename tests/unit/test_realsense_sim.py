@@ -171,3 +171,52 @@ def test_single_view_model_aligns_as_identity():
         assert (~got).mean() < 0.03
     finally:
         sim.close()
+
+
+def test_image_sizes_that_crash_librealsense_align_are_refused_up_front():
+    """librealsense 2.59's rs.align aborts the process (SIGSEGV / heap corruption) on images
+    whose pixel count is not a multiple of 8 (100x75 here, in a subprocess, before the check);
+    the camera model refuses them, every D435i mode passes."""
+    from pdlor.drivers.base import CameraIntrinsics
+    from pdlor.errors import ConfigError
+
+    for w, h in ((100, 75), (10, 10), (7, 5), (0, 480), (640, -1)):
+        with pytest.raises(ConfigError, match="multiple of 8|positive"):
+            D435iCameraModel.at(w, h)
+    for w, h in ((640, 480), (424, 240), (1280, 720), (848, 480), (320, 240), (100, 76)):
+        D435iCameraModel.at(w, h)
+    with pytest.raises(ConfigError, match="intrinsics"):
+        D435iCameraModel.single_view(CameraIntrinsics(320, 240, float("nan"), 300.0, 160.0, 120.0))
+
+
+def test_camera_model_and_simulator_settings_are_checked():
+    from pdlor.errors import ConfigError, LimitViolation
+
+    for kw in ({"depth_unit_m": 0.0}, {"depth_unit_m": float("nan")}, {"depth_unit_m": -0.001}, {"fps": 0},
+               {"fps": 2.5}):
+        with pytest.raises(ConfigError):
+            D435iCameraModel.at(320, 240, **kw)
+    with pytest.raises(ConfigError, match="T_color_depth"):
+        D435iCameraModel(T_color_depth=np.full((4, 4), np.nan))
+    model = D435iCameraModel.at(320, 240)
+    for kw in ({"queue_size": 0}, {"hole_fraction": 1.5}, {"depth_noise_m_per_m2": float("nan")}):
+        with pytest.raises(ConfigError):
+            SimRealSenseD435i(SCENE.renderer(model), model, **kw)
+    sim = SimRealSenseD435i(SCENE.renderer(model), model)
+    try:
+        with pytest.raises(LimitViolation):
+            sim.skip(-5)
+        for fps in (0.0, -1.0, float("nan"), 1e9):
+            with pytest.raises(LimitViolation):
+                sim.start_streaming(fps)
+    finally:
+        sim.close()
+
+
+def test_driver_settings_are_checked():
+    from pdlor.errors import ConfigError
+
+    for kw in ({"width": 640.0}, {"fps": float("nan")}, {"frame_timeout_s": float("inf")},
+               {"frame_timeout_s": 1e10}, {"color_format": "yuyv"}, {"height": True}):
+        with pytest.raises(ConfigError):
+            RealSenseConfig(**kw)
