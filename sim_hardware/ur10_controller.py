@@ -545,6 +545,12 @@ class Ur10Controller:
         """A program arrived on the script port."""
         kind = program_kind(text)
         with self._lock:
+            if kind == "sec":
+                # A secondary program runs alongside the main program on a real UR (it must not
+                # block, and does not stop what runs): so ur_rtde's control script stays running.
+                log.warning("script port: secondary program not interpreted; the running program "
+                            "is left alone; first line: %r", text.strip().splitlines()[0][:80])
+                return
             if kind != "rtde_control":
                 log.warning("script port: program not interpreted (only ur_rtde's control script is "
                             "emulated); first line: %r", text.strip().splitlines()[0][:80] if text.strip() else "")

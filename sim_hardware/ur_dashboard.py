@@ -19,6 +19,15 @@ log = logging.getLogger(__name__)
 
 WELCOME = "Connected: Universal Robots Dashboard Server"
 
+MAX_LINE_BYTES = 4096
+"""Longest command line accepted (bytes, without its newline). Real dashboard commands are
+short; the longest carry a message (``popup <text>``, ``addToLog <text>``) of a few hundred
+characters. The cap bounds what one client can make its connection thread buffer: a client
+that exceeds it, with or without a newline, gets :data:`LINE_TOO_LONG_REPLY` and is
+disconnected."""
+
+LINE_TOO_LONG_REPLY = f"could not understand: line longer than {MAX_LINE_BYTES} bytes, disconnecting"
+
 ROBOT_MODE_NAMES = {
     -1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
     4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE",
@@ -128,27 +137,55 @@ class DashboardServer(ThreadedTcpServer):
         self.backend = backend
         self.commands: list[str] = []
         """Every command line received (for tests and diagnostics; bounded to the last 1000)."""
+        self.lines_too_long = 0
+        """Connections dropped for a line over :data:`MAX_LINE_BYTES` (for tests and diagnostics)."""
 
     def _serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
-        buf = b""
+        buf = bytearray()
         sock.sendall((WELCOME + "\n").encode())
         while self._running:
             data = sock.recv(4096)
             if not data:
                 break
+            # The bytes already in buf hold no newline (complete lines were consumed), so only
+            # the new ones are searched: a client trickling bytes costs O(bytes), not O(n^2).
+            scan = len(buf)
             buf += data
-            while b"\n" in buf:
-                raw, buf = buf.split(b"\n", 1)
-                line = raw.decode("utf-8", "replace").strip("\r")
-                if not line.strip():
-                    continue
-                self.commands.append(line)
-                del self.commands[:-1000]
-                try:
-                    reply, close = reply_for(self.backend, line)
-                except Exception as e:  # noqa: BLE001 - never kill the server on one command
-                    log.exception("dashboard: %r failed", line)
-                    reply, close = f"Failed to execute: {line} ({e})", False
-                sock.sendall((reply + "\n").encode())
-                if close:
+            start = 0
+            while (nl := buf.find(b"\n", scan)) >= 0:
+                raw = bytes(buf[start:nl])
+                start = scan = nl + 1
+                if len(raw) > MAX_LINE_BYTES:
+                    self._refuse_long_line(sock, addr, len(raw))
                     return
+                if not self._handle_line(sock, raw):
+                    return
+            del buf[:start]
+            if len(buf) > MAX_LINE_BYTES:
+                self._refuse_long_line(sock, addr, len(buf))
+                return
+
+    def _handle_line(self, sock: socket.socket, raw: bytes) -> bool:
+        """Answer one command line; False when the connection is to be closed."""
+        line = raw.decode("utf-8", "replace").strip("\r")
+        if not line.strip():
+            return True
+        self.commands.append(line)
+        del self.commands[:-1000]
+        try:
+            reply, close = reply_for(self.backend, line)
+        except Exception as e:  # noqa: BLE001 - never kill the server on one command
+            log.exception("dashboard: %r failed", line)
+            reply, close = f"Failed to execute: {line} ({e})", False
+        sock.sendall((reply + "\n").encode())
+        return not close
+
+    def _refuse_long_line(self, sock: socket.socket, addr: tuple[str, int], n: int) -> None:
+        """One error line, then the caller returns and the base closes the connection: a
+        line this long is no dashboard command, and buffering it further would let one
+        client grow this thread's memory without bound."""
+        with self._lock:
+            self.lines_too_long += 1
+        log.warning("dashboard: %s:%d sent %d bytes in one line (limit %d); disconnecting",
+                    addr[0], addr[1], n, MAX_LINE_BYTES)
+        sock.sendall((LINE_TOO_LONG_REPLY + "\n").encode())

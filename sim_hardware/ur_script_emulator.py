@@ -29,6 +29,8 @@ a URScript runtime error would, so the client's call returns False instead of pr
 from __future__ import annotations
 
 import logging
+import math
+import re
 import socket
 from collections import deque
 from collections.abc import Callable
@@ -94,6 +96,19 @@ COMMAND_NAMES = {
 HISTORY_CYCLES = 1000
 """Joint-position history kept for getActualJointPositionsHistory (cycles)."""
 
+MAX_GRAVITY_M_S2 = 100.0
+"""Largest gravity vector setGravity accepts (about 10 g). The controller's gravity is what a
+mounting angle turns Earth's 9.81 m/s^2 into; anything much larger is a bug in the caller, and
+it would go straight into the payload compensation of ``actual_TCP_force`` for every client."""
+
+MAX_PAYLOAD_KG = 100.0
+"""Largest payload mass setPayload/setTargetPayload accept: ten times a UR10's rated 10 kg
+(UR10e: 12.5 kg), so only absurd values are refused."""
+
+MAX_OFFSET_M = 10.0
+"""Largest TCP offset (setTcp) and payload centre of gravity, as a distance from the flange:
+several times a UR10's 1.3 m reach, so only absurd values are refused."""
+
 
 def pose_to_matrix(p: np.ndarray) -> np.ndarray:
     """UR pose ``[x, y, z, rx, ry, rz]`` (rotation vector) to a 4x4 matrix."""
@@ -110,6 +125,18 @@ def matrix_to_pose(T: np.ndarray) -> np.ndarray:
 
 class ScriptError(PdlorError):
     """What a URScript runtime error would be: the script stops."""
+
+
+def _finite(name: str, values: np.ndarray | float, *, max_norm: float = math.inf) -> np.ndarray:
+    """``values`` as a float array if every one is finite and their norm at most ``max_norm``,
+    else a :class:`ScriptError` naming the command: refusing stops the script with that reason
+    instead of letting a NaN reach the controller state every client reads."""
+    v = np.asarray(values, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        raise ScriptError(f"{name}: arguments must be finite, got {v}")
+    if float(np.linalg.norm(v)) > max_norm:
+        raise ScriptError(f"{name}: {v} is larger than {max_norm:g} in norm")
+    return v
 
 
 @dataclass
@@ -202,6 +229,12 @@ class ControlScriptEmulator:
             self.fail(str(e))
         except SafetyStop as e:
             self.fail(f"safety stop: {e}")
+        except Exception as e:  # noqa: BLE001 - a bug in one command must not wedge the script
+            # Escaping here would abort the controller cycle every 2 ms with the command
+            # latched and never answered; a URScript runtime error stops the script instead.
+            name = COMMAND_NAMES.get(self.current_cmd, "?")
+            log.exception("control script: unexpected error in command %d (%s)", self.current_cmd, name)
+            self.fail(f"internal error in command {self.current_cmd} ({name}): {type(e).__name__}: {e}")
 
     def fail(self, reason: str) -> None:
         self.last_error = reason
@@ -432,17 +465,23 @@ class ControlScriptEmulator:
         if cmd == FORCE_MODE_SET_GAIN_SCALING:
             self._gain_scaling = float(np.clip(ad[0], 0.0, 2.0))
             return True
-        if cmd == SET_PAYLOAD:
-            ctrl.set_payload(float(ad[0]), ad[1:4])
-            return True
-        if cmd == SET_TARGET_PAYLOAD:
-            ctrl.set_payload(float(ad[0]), ad[1:4], ad[4:10])
+        if cmd in (SET_PAYLOAD, SET_TARGET_PAYLOAD):
+            name = COMMAND_NAMES[cmd]
+            mass = float(_finite(name, ad[0]))
+            if not 0.0 <= mass <= MAX_PAYLOAD_KG:
+                raise ScriptError(f"{name}: mass must be in [0, {MAX_PAYLOAD_KG:g}] kg, got {mass}")
+            cog = _finite(name, ad[1:4], max_norm=MAX_OFFSET_M)
+            if cmd == SET_PAYLOAD:
+                ctrl.set_payload(mass, cog)
+            else:
+                ctrl.set_payload(mass, cog, _finite(name, ad[4:10]))
             return True
         if cmd == SET_GRAVITY:
-            ctrl.gravity_b = ad[0:3].copy()
+            ctrl.gravity_b = _finite("setGravity", ad[0:3], max_norm=MAX_GRAVITY_M_S2).copy()
             return True
         if cmd == SET_TCP:
-            ctrl.set_tcp(ad[0:6])
+            _finite("setTcp", ad[0:3], max_norm=MAX_OFFSET_M)
+            ctrl.set_tcp(_finite("setTcp", ad[0:6]))
             return True
         if cmd == GET_TCP_OFFSET:
             self._out_vec(ctrl.tcp_offset)
@@ -491,13 +530,15 @@ class ControlScriptEmulator:
             ctrl.set_watchdog(float(ad[0]), self.off)
             return True
         if cmd == JOG_START:
-            speeds = ad[0:6].copy()
-            feature = int(round(ad[6]))
-            acc = max(float(ad[7]), 1e-3)
+            # Checked before int(round(...)): a NaN/inf feature would raise ValueError or
+            # OverflowError there, and a NaN speed or acceleration would reach the arm.
+            speeds = _finite("jogStart", ad[0:6]).copy()
+            feature = int(round(float(_finite("jogStart", ad[6]))))
+            acc = max(float(_finite("jogStart", ad[7])), 1e-3)
             if feature == 1:
                 R = ctrl.T_base_tcp[:3, :3]
             elif feature == 2:
-                R = rotvec_to_matrix(ad[11:14])
+                R = rotvec_to_matrix(_finite("jogStart", ad[8:14])[3:6])
             else:
                 R = np.eye(3)
             self._end_op()
@@ -515,17 +556,44 @@ class ControlScriptEmulator:
 # ----------------------------------------------------------------------------- script port
 
 
+MAX_PROGRAM_BYTES = 1 << 20
+"""Largest program the script port accepts (1 MiB). The control script ur_rtde 1.6.5 uploads
+is 42 163 bytes (measured on this port), so this leaves about 25 times that as headroom, while
+it bounds what one connection can make the port buffer. A connection whose program grows past
+it is dropped and nothing of it is run."""
+
+_TAIL_PEEK_BYTES = 256
+"""A last line without its newline is read for completeness only if it is at most this long
+(a closing ``end`` line is short). Longer ones wait for the newline or the quiet time, so a
+client trickling one endless line is never re-scanned."""
+
+_SEC_RE = re.compile(r"sec\s+\w+\s*\(\s*\)\s*:")
+
+
 def program_kind(text: str) -> str:
-    """``rtde_control`` for ur_rtde's control script, ``other`` for anything else."""
+    """``rtde_control`` for ur_rtde's control script, ``sec`` for a secondary program (first
+    statement ``sec name():``), ``other`` for anything else."""
     for line in text.splitlines():
         s = line.strip()
         if not s or s.startswith("#"):
             continue
-        return "rtde_control" if s.replace(" ", "").startswith("defrtde_control():") else "other"
+        if s.replace(" ", "").startswith("defrtde_control():"):
+            return "rtde_control"
+        return "sec" if _SEC_RE.match(s) else "other"
     return "other"
 
 
 _BLOCK_OPENERS = ("def ", "thread ", "if ", "while ", "for ")
+
+
+def _block_step(line: str) -> int:
+    """+1 for a line that opens a block, -1 for ``end``, 0 otherwise (comments ignored)."""
+    s = line.split("#", 1)[0].strip()
+    if not s:
+        return 0
+    if s.endswith(":") and (s.startswith(_BLOCK_OPENERS) or s.startswith("sec ")):
+        return 1
+    return -1 if s == "end" else 0
 
 
 def _looks_complete(text: str) -> bool:
@@ -535,30 +603,77 @@ def _looks_complete(text: str) -> bool:
     depth = 0
     opened = False
     for line in text.splitlines():
-        s = line.split("#", 1)[0].strip()
-        if not s:
-            continue
-        if s.endswith(":") and (s.startswith(_BLOCK_OPENERS) or s.startswith("sec ")):
-            depth += 1
-            opened = True
-        elif s == "end":
-            depth -= 1
+        step = _block_step(line)
+        depth += step
+        opened = opened or step > 0
     return opened and depth <= 0 and text.rstrip().endswith("end")
+
+
+class _ProgramScanner:
+    """:func:`_looks_complete` fed one received chunk at a time: each byte is decoded and
+    scanned once (complete lines are folded into the block depth; the unfinished last line is
+    only peeked at while short), so a program trickled in small pieces costs O(its size), not
+    O(size^2) as re-checking the whole buffer on every read would."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self._depth = 0
+        self._opened = False
+        self._ends_with_end = False  # last non-blank complete line ends in "end"
+        self._lines_end = 0  # buf[:_lines_end] is folded into the state above
+        self._searched = 0  # buf[_lines_end:_searched] holds no newline
+
+    def feed(self, buf: bytearray) -> bool:
+        """``buf`` grew (only appended to since the last call or :meth:`reset`); True when it
+        now holds a complete program."""
+        nl = buf.rfind(b"\n", self._searched)
+        self._searched = len(buf)
+        if nl >= 0:
+            # A newline byte never occurs inside a multi-byte UTF-8 sequence: safe to cut here.
+            for line in buf[self._lines_end:nl + 1].decode("utf-8", "replace").splitlines():
+                self._fold(line)
+            self._lines_end = nl + 1
+        depth, opened, ends = self._depth, self._opened, self._ends_with_end
+        tail_n = len(buf) - self._lines_end
+        if 0 < tail_n <= _TAIL_PEEK_BYTES:
+            tail = buf[self._lines_end:].decode("utf-8", "replace")
+            for line in tail.splitlines():
+                step = _block_step(line)
+                depth += step
+                opened = opened or step > 0
+                if line.strip():
+                    ends = line.rstrip().endswith("end")
+        elif tail_n > _TAIL_PEEK_BYTES:
+            return False  # a long unfinished line: not an "end"; wait for more
+        return opened and depth <= 0 and ends
+
+    def _fold(self, line: str) -> None:
+        step = _block_step(line)
+        self._depth += step
+        self._opened = self._opened or step > 0
+        if line.strip():
+            self._ends_with_end = line.rstrip().endswith("end")
 
 
 class ScriptServer(ThreadedTcpServer):
     """Port 30003: accepts programs as text. A program is complete as soon as its top-level
     block is closed (see :func:`_looks_complete`), otherwise after ``quiet_s`` without data.
-    Nothing is sent back (UR's realtime state stream on this port is not emulated)."""
+    Nothing is sent back (UR's realtime state stream on this port is not emulated). A program
+    larger than :data:`MAX_PROGRAM_BYTES` drops the connection and is not delivered."""
 
     thread_name = "urscript"
 
     def __init__(self, on_program: Callable[[str], None], host: str = "127.0.0.1", port: int = 30003,
-                 *, quiet_s: float = 0.3) -> None:
+                 *, quiet_s: float = 0.3, max_program_bytes: int = MAX_PROGRAM_BYTES) -> None:
         super().__init__(host, port)
         self.on_program = on_program
         self.quiet_s = quiet_s
+        self.max_program_bytes = int(max_program_bytes)
         self.programs_received = 0
+        self.programs_too_large = 0
+        """Connections dropped for a program over ``max_program_bytes`` (for tests and diagnostics)."""
 
     def _deliver(self, buf: bytearray) -> None:
         if buf.strip():
@@ -572,6 +687,7 @@ class ScriptServer(ThreadedTcpServer):
 
     def _serve(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         buf = bytearray()
+        scanner = _ProgramScanner()
         try:
             while self._running:
                 sock.settimeout(self.quiet_s if buf else 1.0)
@@ -580,12 +696,22 @@ class ScriptServer(ThreadedTcpServer):
                 except TimeoutError:
                     if buf:
                         self._deliver(buf)  # no block structure: take what came as one program
+                        scanner.reset()
                     continue
                 if not data:
                     break
                 buf += data
-                if _looks_complete(buf.decode("utf-8", "replace")):
+                if len(buf) > self.max_program_bytes:
+                    with self._lock:
+                        self.programs_too_large += 1
+                    log.warning("script port: %s:%d sent more than %d bytes without completing a program; "
+                                "dropping the connection, nothing of it is run",
+                                addr[0], addr[1], self.max_program_bytes)
+                    buf.clear()  # a truncated program is not a program: never deliver it
+                    return
+                if scanner.feed(buf):
                     self._deliver(buf)
+                    scanner.reset()
         except OSError:
             pass
         finally:
