@@ -44,14 +44,19 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, Trajectory
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from pdlor.control import _fast
 from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.pd_force import PdForceConfig, PdForceController
 from pdlor.control.safety import SafetyConfig, SafetySupervisor, SafetyVerdict
-from pdlor.control.smoothing import JointSmoother, SmootherConfig
+from pdlor.control.smoothing import (
+    MIN_GOAL_ACCEL_RAD_S2,
+    MIN_GOAL_SPEED_RAD_S,
+    JointSmoother,
+    SmootherConfig,
+)
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
 from pdlor.errors import ConfigError, LifecycleError, LimitViolation, SafetyStop
 from pdlor.geometry import (
@@ -185,6 +190,11 @@ acceleration over it)."""
 LINEAR_JOINT_SPEED_FRACTION = 0.8
 """A straight-line move is slowed down where a joint would need more than this fraction of its
 speed or acceleration limit, so that ruckig can follow the line."""
+MIN_LINEAR_SPEED_M_S = 1e-4
+"""Smallest speed a straight-line move may ask for (m/s): 0.1 mm/s. Near the float minimum
+ruckig finds no profile for the path parameter."""
+MIN_LINEAR_ACCEL_M_S2 = 1e-4
+"""Smallest acceleration a straight-line move may ask for (m/s^2)."""
 LINEAR_MAX_JUMP_RAD = 0.25
 """Between two checked points of a straight-line move no joint's step may differ from the
 step before it by more than this (the first step: from the start), rad: a branch flip or a
@@ -214,7 +224,11 @@ class _LinearPath:
         inp.current_position, inp.target_position = [0.0], [1.0]
         inp.max_velocity, inp.max_acceleration = [sdot_max], [sddot_max]
         inp.max_jerk = [sddot_max / LINEAR_ACCEL_RAMP_S]
-        if otg.calculate(inp, traj) not in (Result.Working, Result.Finished):
+        try:
+            ok = otg.calculate(inp, traj) in (Result.Working, Result.Finished)
+        except RuckigError:  # limits it cannot plan with
+            ok = False
+        if not ok or not math.isfinite(traj.duration):
             raise LimitViolation(f"linear move: no profile for ds/dt {sdot_max:g}, d2s/dt2 {sddot_max:g}")
         self._traj, self.T = traj, float(traj.duration)
 
@@ -365,9 +379,10 @@ class ControlPipeline:
         if self._mode is not ControlMode.POSITION:
             raise LifecycleError(f"set_joint_target needs POSITION mode (now {self._mode.value})")
         q = self.safety.validate_joint_command(q_rad)
-        for name, v in (("speed_rad_s", speed_rad_s), ("accel_rad_s2", accel_rad_s2)):
-            if v is not None and not (math.isfinite(v) and v > 0.0):
-                raise LimitViolation(f"{name} must be finite and > 0, got {v!r}")
+        for name, v, lo in (("speed_rad_s", speed_rad_s, MIN_GOAL_SPEED_RAD_S),
+                            ("accel_rad_s2", accel_rad_s2, MIN_GOAL_ACCEL_RAD_S2)):
+            if v is not None and not (math.isfinite(v) and v >= lo):
+                raise LimitViolation(f"{name} must be finite and >= {lo:g}, got {v!r}")
         if self.safety.recovery:
             why = self.safety.recovery_violation(q)
             if why is not None:
@@ -399,9 +414,9 @@ class ControlPipeline:
             raise LifecycleError(f"a linear move needs POSITION mode (now {self._mode.value})")
         if not self._initialized:
             raise LifecycleError("a linear move needs a first tick (no joint state yet)")
-        for name, v in (("speed_m_s", speed_m_s), ("accel_m_s2", accel_m_s2)):
-            if not (math.isfinite(v) and v > 0.0):
-                raise LimitViolation(f"{name} must be finite and > 0, got {v!r}")
+        for name, v, lo in (("speed_m_s", speed_m_s, MIN_LINEAR_SPEED_M_S), ("accel_m_s2", accel_m_s2, MIN_LINEAR_ACCEL_M_S2)):
+            if not (math.isfinite(v) and v >= lo):
+                raise LimitViolation(f"{name} must be finite and >= {lo:g}, got {v!r}")
         T1 = np.asarray(T_base_goal, dtype=np.float64)
         if T1.shape != (4, 4) or not all_finite(T1.ravel()):
             raise LimitViolation("linear move: the goal must be a finite 4x4 matrix")

@@ -70,6 +70,12 @@ UR10_SMOOTH_J_MAX_RAD_S3: Vec6 = (1000.0, 1000.0, 1000.0, 1500.0, 1500.0, 1500.0
 
 _OK = (Result.Working, Result.Finished)
 
+MIN_GOAL_SPEED_RAD_S = 1e-3
+"""Smallest speed cap a joint move may ask for (rad/s). Below it a move takes hours, and caps
+near the float minimum (5e-324) made ruckig plan NaN or 1e28 rad targets from a moving arm."""
+MIN_GOAL_ACCEL_RAD_S2 = 1e-3
+"""Smallest acceleration cap a joint move may ask for (rad/s^2), for the same reason."""
+
 
 @dataclass(frozen=True)
 class SmootherConfig:
@@ -172,11 +178,11 @@ class JointSmoother:
         them, the others move slower), under the configured limits (and the speed scale);
         None: no cap. :meth:`track` and :meth:`stop_update` keep the configured limits."""
         caps = []
-        for name, v in (("v_rad_s", v_rad_s), ("a_rad_s2", a_rad_s2)):
+        for name, v, lo in (("v_rad_s", v_rad_s, MIN_GOAL_SPEED_RAD_S), ("a_rad_s2", a_rad_s2, MIN_GOAL_ACCEL_RAD_S2)):
             if v is not None:
                 v = float(v)
-                if not (math.isfinite(v) and v > 0.0):
-                    raise LimitViolation(f"{name} must be finite and > 0, got {v!r}")
+                if not (math.isfinite(v) and v >= lo):
+                    raise LimitViolation(f"{name} must be finite and >= {lo:g}, got {v!r}")
             caps.append(v)
         self._goal_v_cap, self._goal_a_cap = caps
         self._apply_limits()
@@ -256,11 +262,19 @@ class JointSmoother:
         self.initialized = True
 
     def _run(self) -> Result:
-        """One ruckig cycle from the current input; the state advances only on success."""
+        """One ruckig cycle from the current input; the state advances only on success.
+
+        After a failed calculation ruckig's output trajectory is left half-written while its
+        cached input still matches the last good one, so the next cycle with that input would
+        continue along the wreck (a brake that decelerated at the failed goal's 1e-3 rad/s^2
+        while the position ran off by tens of radians). ``reset`` forces a fresh calculation."""
         try:
             res = self._otg.update(self._inp, self._out)
         except (RuckigError, RuntimeError, ValueError):
+            self._otg.reset()
             return Result.Error
+        if res not in _OK:
+            self._otg.reset()
         if res in _OK:
             out = self._out
             self._q[:] = out.new_position

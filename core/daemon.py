@@ -897,7 +897,11 @@ class Daemon:
             from pdlor.geometry import Pose
 
             home = np.asarray(hw.world.config.q_home_rad, dtype=np.float64)
-            res = hw.kinematics.ik(Pose(req.pose_b[:3], req.pose_b[3:]).matrix(), home, "tool0")
+            try:
+                target = Pose(req.pose_b[:3], req.pose_b[3:]).matrix()
+            except PdlorError as e:
+                return m.ErrorReply(m.ErrorCode.REJECTED, f"reset: {e}").encode()
+            res = hw.kinematics.ik(target, home, "tool0")
             if not res.success:
                 return m.ErrorReply(m.ErrorCode.REJECTED, f"reset: pose unreachable ({res.message})").encode()
             q = res.q_rad

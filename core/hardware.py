@@ -219,8 +219,9 @@ def live_counters(devs: DeviceSet) -> dict[str, Any]:
                  "status_warnings"):
         if hasattr(ft, name):
             out[f"ft_{name}"] = getattr(ft, name)
-    if hasattr(devs.arm, "watchdog_kicks"):
-        out["arm_watchdog_kicks"] = devs.arm.watchdog_kicks  # the UR's RTDE watchdog is being fed
+    arm = getattr(devs, "arm", None)
+    if hasattr(arm, "watchdog_kicks"):
+        out["arm_watchdog_kicks"] = arm.watchdog_kicks  # the UR's RTDE watchdog is being fed
     cam = devs.camera
     for name in ("frames_dropped", "framesets_incomplete"):
         if cam is not None and hasattr(cam, name):

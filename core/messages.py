@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import enum
 import json
+import math
 import re
 import struct
 from dataclasses import dataclass, field
@@ -336,8 +337,8 @@ def decode_header(buf: bytes | memoryview, offset: int = 0) -> Header:
         raise ProtocolError(f"unknown message type {mtype}") from None
     if n - HEADER_SIZE < body_len:
         raise ProtocolError(f"truncated: header announces {body_len} body bytes, {n - HEADER_SIZE} present")
-    if stamp != stamp:  # NaN
-        raise ProtocolError("stamp is NaN")
+    if not math.isfinite(stamp):
+        raise ProtocolError(f"stamp is {stamp} (must be finite seconds)")
     return Header(t, flags, seq, body_len, stamp)
 
 
@@ -357,13 +358,30 @@ def _vec(name: str, v: Any, n: int) -> np.ndarray:
     return a
 
 
+_CONTROL_CHARS = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def _check_quaternion(what: str, q: np.ndarray) -> None:
+    """A quaternion that normalises: not (near) zero, and not so large that its norm overflows
+    to inf (which passed a bare ``norm < 1e-6`` check)."""
+    with np.errstate(over="ignore"):
+        n = float(np.linalg.norm(q))
+    if not (math.isfinite(n) and 1e-6 <= n <= 1e6):
+        raise ProtocolError(f"{what}: quaternion norm {n:g} (must be near 1)")
+
+
 def _text(b: bytes, what: str) -> str:
+    """UTF-8 text with control characters (newlines included) shown as ``\\xNN`` escapes:
+    reasons end up in log lines, and a reason must not be able to start a forged one. They are
+    escaped, not refused: an emergency stop goes through whatever its reason says."""
     if len(b) > MAX_REASON_BYTES:
         raise ProtocolError(f"{what}: {len(b)} bytes, at most {MAX_REASON_BYTES}")
     try:
-        return b.decode("utf-8")
+        text = b.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ProtocolError(f"{what}: not UTF-8 ({e})") from None
+    return _CONTROL_CHARS.sub(lambda c: f"\\x{ord(c.group()):02x}" if ord(c.group()) < 0x100
+                              else f"\\u{ord(c.group()):04x}", text)
 
 
 def _clip_text(s: str) -> bytes:
@@ -508,6 +526,7 @@ class ImageMsg(Message):
             raise ProtocolError(f"image dtype {a.dtype} has no wire code")
         if a.ndim not in (2, 3):
             raise ProtocolError(f"image must have 2 or 3 dimensions, got {a.ndim}")
+        _check_image_layout(self.kind, a.dtype, a.shape)
         shape = list(a.shape) + [1] * (3 - a.ndim)
         head = _IMAGE.pack(self.kind, code, a.ndim, frame_code(self.frame), *shape,
                            self.sequence & 0xFFFFFFFF, self.dropped_before & 0xFFFFFFFF)
@@ -526,6 +545,7 @@ class ImageMsg(Message):
             raise ProtocolError(f"image: bad ndim {ndim} for shape {(s0, s1, s2)}")
         dt = _DTYPES[code]
         shape = (s0, s1, s2)[:ndim]
+        _check_image_layout(kind, dt, shape)
         need = s0 * s1 * s2 * dt.itemsize
         if len(body) - _IMAGE.size != need:
             raise ProtocolError(f"image: {len(body) - _IMAGE.size} pixel bytes, shape {shape} {dt} needs {need}")
@@ -533,6 +553,14 @@ class ImageMsg(Message):
         if dt.kind == "f":
             _finite("depth image", data)
         return cls(kind, data, sequence, dropped, frame_name(fcode), h.stamp_s, h.seq, h.flags)
+
+
+def _check_image_layout(kind: int, dtype: np.dtype, shape: tuple[int, ...]) -> None:
+    """Colour is uint8 H x W x 3, depth float32 H x W (metres): what every reader expects."""
+    if kind == ImageKind.COLOR and not (dtype == np.uint8 and len(shape) == 3 and shape[2] == 3):
+        raise ProtocolError(f"image: colour must be uint8 HxWx3, got {np.dtype(dtype)} {tuple(shape)}")
+    if kind == ImageKind.DEPTH and not (dtype == np.float32 and len(shape) == 2):
+        raise ProtocolError(f"image: depth must be float32 HxW metres, got {np.dtype(dtype)} {tuple(shape)}")
 
 
 _INTR = struct.Struct("<II9dB")
@@ -676,8 +704,7 @@ class MovePose(Message):
         a = _finite("move_pose", np.array(_MOVE_POSE.unpack(body)))
         if a[7] <= 0 or a[8] <= 0:
             raise ProtocolError(f"move_pose: speed and acceleration must be > 0, got {a[7]}, {a[8]}")
-        if np.linalg.norm(a[3:7]) < 1e-6:
-            raise ProtocolError("move_pose: quaternion has zero norm")
+        _check_quaternion("move_pose", a[3:7])
         return cls(a[:7], float(a[7]), float(a[8]), h.stamp_s, h.seq, h.flags)
 
 
@@ -801,6 +828,8 @@ class SafetyStatusMsg(Message):
         if len(body) < _SAFETY.size:
             raise ProtocolError(f"safety: body is {len(body)} bytes, at least {_SAFETY.size}")
         rule, status, mode, latched, trips = _SAFETY.unpack_from(body)
+        if latched > 1:
+            raise ProtocolError(f"safety: latched must be 0 or 1, got {latched}")
         try:
             rule = SafetyRule(rule)
         except ValueError:
@@ -835,6 +864,8 @@ class CommandAck(Message):
         if len(body) < _ACK.size:
             raise ProtocolError(f"ack: body is {len(body)} bytes, at least {_ACK.size}")
         t, ok, cseq = _ACK.unpack_from(body)
+        if ok > 1:
+            raise ProtocolError(f"ack: accepted must be 0 or 1, got {ok}")
         return cls(t, bool(ok), cseq, _text(bytes(body[_ACK.size:]), "ack reason"), h.stamp_s, h.seq, h.flags)
 
 
@@ -870,6 +901,11 @@ class StepRequest(Message):
             raise ProtocolError(f"step: n_ticks {n} outside 1..{MAX_STEP_TICKS}")
         cmd = None
         if len(body) > _STEP_REQ.size:
+            # The embedded type is checked before its body is decoded: a step nested in a step
+            # (in a step...) is refused at the first level, not followed down to a RecursionError.
+            inner = decode_header(body, _STEP_REQ.size).msg_type
+            if inner not in COMMAND_KEY_TYPES.values():
+                raise ProtocolError(f"step: embedded {inner.name} is not a command")
             cmd, used = decode_from(body, _STEP_REQ.size)
             if _STEP_REQ.size + used != len(body):
                 raise ProtocolError("step: bytes after the embedded command")
@@ -896,12 +932,20 @@ class StepReply(Message):
 
     @classmethod
     def _from_body(cls, body: memoryview, h: Header) -> StepReply:
-        arm, n1 = decode_from(body, 0)
-        wrench, n2 = decode_from(body, n1)
-        safety, n3 = decode_from(body, n1 + n2)
+        parts: list[Message] = []
+        used = 0
+        for want in (MsgType.ARM_STATE, MsgType.WRENCH, MsgType.SAFETY_STATUS):
+            got = decode_header(body, used).msg_type  # checked before decoding (no nesting)
+            if got is not want:
+                raise ProtocolError(f"step reply: expected arm state, wrench, safety status; got {got.name} "
+                                    f"where {want.name} belongs")
+            msg, n = decode_from(body, used)
+            parts.append(msg)
+            used += n
+        arm, wrench, safety = parts
         if not (isinstance(arm, ArmStateMsg) and isinstance(wrench, WrenchMsg) and isinstance(safety, SafetyStatusMsg)):
             raise ProtocolError("step reply: expected arm state, wrench, safety status")
-        if n1 + n2 + n3 != len(body):
+        if used != len(body):
             raise ProtocolError("step reply: trailing bytes")
         return cls(arm, wrench, safety, h.stamp_s, h.seq, h.flags)
 
@@ -934,8 +978,8 @@ class ResetRequest(Message):
         if v[0] not in (0, 1, 2):
             raise ProtocolError(f"reset: unknown mode {v[0]}")
         a = _finite("reset", np.array(v[1:]))
-        if v[0] == 2 and np.linalg.norm(a[9:13]) < 1e-6:
-            raise ProtocolError("reset: quaternion has zero norm")
+        if v[0] == 2:
+            _check_quaternion("reset", a[9:13])
         return cls(v[0], a[:6], a[6:], h.stamp_s, h.seq, h.flags)
 
 
@@ -980,12 +1024,28 @@ class InfoReply(Message):
     @classmethod
     def _from_body(cls, body: memoryview, h: Header) -> InfoReply:
         try:
-            info = json.loads(bytes(body).decode("utf-8"))
+            info = json.loads(bytes(body).decode("utf-8"), parse_constant=_no_json_constant,
+                              parse_float=_finite_json_float)
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ProtocolError(f"info: body is not UTF-8 JSON ({e})") from None
+        except RecursionError:
+            raise ProtocolError("info: JSON nested too deeply") from None
         if not isinstance(info, dict):
             raise ProtocolError("info: body is not a JSON object")
         return cls(info, h.stamp_s, h.seq, h.flags)
+
+
+def _no_json_constant(name: str) -> Any:
+    """NaN and Infinity are not JSON (the encoder refuses them): refused on decode too, so a
+    decoded reply always encodes again."""
+    raise ProtocolError(f"info: {name} is not valid JSON")
+
+
+def _finite_json_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise ProtocolError(f"info: number {text[:40]} overflows a double")
+    return v
 
 
 _CLASSES: dict[MsgType, type[Message]] = {
@@ -1016,6 +1076,8 @@ _CLASSES: dict[MsgType, type[Message]] = {
 
 def decode_from(buf: bytes | memoryview, offset: int = 0) -> tuple[Message, int]:
     """Decode one message starting at ``offset``; returns it and the bytes it used."""
+    if not isinstance(buf, (bytes, bytearray, memoryview)):
+        raise ProtocolError(f"payload must be bytes, got {type(buf).__name__}")
     mv = memoryview(buf)
     h = decode_header(mv, offset)
     body = mv[offset + HEADER_SIZE: offset + HEADER_SIZE + h.body_len]
@@ -1023,8 +1085,8 @@ def decode_from(buf: bytes | memoryview, offset: int = 0) -> tuple[Message, int]
         msg = _CLASSES[h.msg_type]._from_body(body, h)
     except ProtocolError:
         raise
-    except (struct.error, ValueError, TypeError, IndexError, KeyError) as e:  # defensive
-        raise ProtocolError(f"{h.msg_type.name}: {e}") from None
+    except (struct.error, ValueError, TypeError, IndexError, KeyError, OverflowError, RecursionError) as e:  # defensive
+        raise ProtocolError(f"{h.msg_type.name}: {type(e).__name__}: {e}") from None
     return msg, HEADER_SIZE + h.body_len
 
 
@@ -1049,5 +1111,5 @@ def peek_type(buf: bytes | memoryview) -> MsgType | None:
     """The message type byte if the header is readable, else None (for counting rejections)."""
     try:
         return decode_header(buf).msg_type
-    except ProtocolError:
+    except (ProtocolError, TypeError):
         return None

@@ -179,3 +179,72 @@ def test_the_readme_documents_every_key_and_every_message_type() -> None:
                      if not any(r.startswith(f"`{t.name}` ({int(t)})") or f"`{t.name}` ({int(t)})" in r for r in rows)]
     assert not missing_keys, missing_keys
     assert not missing_types, missing_types
+
+
+# ---------------------------------------------------------------- found by fuzzing (2026-12-15)
+
+
+def test_a_step_nested_in_steps_is_refused_at_the_first_level():
+    """Each level used to be decoded before its type was checked: 500 levels (14 kB) raised
+    RecursionError instead of ProtocolError, and the daemon logged 3000-line tracebacks."""
+    b = m.Stop(1.0).encode()
+    for _ in range(500):
+        b = m.encode_header(m.MsgType.STEP_REQUEST, len(b) + 4) + struct.pack("<I", 1) + b
+    with pytest.raises(ProtocolError, match="STEP_REQUEST is not a command"):
+        m.decode(b)
+    reply = m.encode_header(m.MsgType.STEP_REPLY, len(b)) + b
+    with pytest.raises(ProtocolError, match="expected arm state"):
+        m.decode(reply)
+
+
+def test_info_json_that_could_not_be_encoded_again_is_refused():
+    for body in (b"[" * 100000, b'{"a":NaN}', b'{"a":Infinity}', b'{"a":1e999}', b'{"a":-Infinity}'):
+        with pytest.raises(ProtocolError, match="info"):
+            m.decode(m.encode_header(m.MsgType.INFO, len(body)) + body)
+    ok = m.InfoReply({"a": 1.5, "b": [1, 2]}).encode()
+    assert m.decode(ok).encode() == ok
+
+
+def test_an_overflowing_reset_quaternion_and_non_finite_stamps_are_malformed():
+    req = m.ResetRequest(2, np.zeros(6), np.array([0.4, 0.0, 0.3, 1e200, 1e200, 1e200, 1e200]))
+    with pytest.raises(ProtocolError, match="quaternion norm"):
+        m.decode(req.encode())
+    for stamp in (float("inf"), float("-inf"), float("nan")):
+        with pytest.raises(ProtocolError, match="stamp"):
+            m.decode(m.Stop(1.0, stamp_s=stamp).encode())
+    assert m.decode(m.Stop(1.0, stamp_s=1e308).encode()).stamp_s == 1e308  # large is fine
+
+
+def test_boolean_bytes_other_than_0_and_1_are_malformed():
+    for msg, where in ((m.SafetyStatusMsg(m.SafetyRule.NONE, 0, 0, True, 0, "x"), "latched"),
+                       (m.CommandAck(int(m.MsgType.STOP), True, 3, "ok"), "accepted")):
+        b = bytearray(msg.encode())
+        body = m.HEADER_SIZE
+        i = body + (3 if where == "latched" else 1)  # <B B B B I> / <B B I>: the flag's offset
+        assert b[i] == 1
+        b[i] = 2
+        with pytest.raises(ProtocolError, match=where):
+            m.decode(bytes(b))
+
+
+def test_images_must_have_the_layout_of_their_kind():
+    with pytest.raises(ProtocolError, match="depth must be float32"):
+        m.ImageMsg(m.ImageKind.DEPTH, np.zeros((4, 5), dtype=np.uint8)).encode()
+    good = bytearray(m.ImageMsg(m.ImageKind.DEPTH, np.zeros((4, 5), dtype=np.float32)).encode())
+    good[m.HEADER_SIZE] = m.ImageKind.COLOR  # a float32 HxW image announced as colour
+    with pytest.raises(ProtocolError, match="colour must be uint8"):
+        m.decode(bytes(good))
+
+
+def test_control_characters_in_reasons_cannot_forge_log_lines():
+    forged = "x\n2026-12-15 00:00:00,000 ERROR pdlor.daemon: FORGED\r\x10\u2028"
+    got = m.decode(m.EmergencyStop(forged).encode()).reason
+    assert "\n" not in got and "\r" not in got and "\x10" not in got and "\u2028" not in got
+    assert got == "x\\x0a2026-12-15 00:00:00,000 ERROR pdlor.daemon: FORGED\\x0d\\x10\\u2028"
+
+
+def test_non_bytes_input_is_a_protocol_error_everywhere():
+    for bad in (None, "PDLR", 5):
+        with pytest.raises(ProtocolError):
+            m.decode_from(bad)  # type: ignore[arg-type]
+        assert m.peek_type(bad) is None  # type: ignore[arg-type]

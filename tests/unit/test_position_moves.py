@@ -64,7 +64,7 @@ def test_without_caps_a_joint_move_uses_the_smoother_limits_and_a_new_target_dro
     assert pipe.smoother.goal_limits == (None, None)
 
 
-@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), 5e-324, 1e-9])
 def test_bad_joint_move_caps_are_refused_and_nothing_changes(pipe, bad, track) -> None:
     loop = track(pipe)
     loop.tick()
@@ -269,3 +269,14 @@ def test_an_ik_failure_on_the_way_stops_the_arm_on_the_line(ur10, track) -> None
     assert zs[-1] == pytest.approx(0.0412, abs=1e-6)  # and goes back to the last good point
     off, _, _ = _line_check(ur10, outs, "tool0", T0[:3, 3], T1[:3, 3])
     assert np.max(off) < 1e-4 and np.allclose(loop.dq, 0.0, atol=1e-9)  # braking in joint space: near the line
+
+
+@pytest.mark.parametrize("speed, accel", [(5e-324, 0.5), (0.1, 5e-324), (1e-9, 1e-9)])
+def test_linear_move_limits_below_the_minimum_are_refused(pipe, ur10, track, speed, accel) -> None:
+    """5e-324 used to reach ruckig, whose RuckigError came out as an internal error."""
+    loop = track(pipe)
+    loop.tick()
+    T1 = ur10.fk(Q0, "tool0")
+    T1[:3, 3] += [0.0, 0.0, 0.05]
+    with pytest.raises(LimitViolation, match=">="):
+        pipe.move_linear(T1, "tool0", speed, accel)

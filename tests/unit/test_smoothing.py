@@ -232,3 +232,38 @@ def test_bad_target_brakes_and_bad_config_raises() -> None:
         SmootherConfig(v_max_rad_s=(0.0,) * 6)
     with pytest.raises(ConfigError):
         SmootherConfig(stream_horizon_s=0.001)
+
+
+def test_a_goal_ruckig_cannot_plan_from_a_moving_arm_brakes_sanely():
+    """New caps of 1e-3 rad/s and rad/s^2 while a joint turns at 0.4 rad/s: ruckig finds no
+    profile. Its output trajectory was then left half-written and the brake that followed ran
+    along it, decelerating at the failed goal's 1e-3 rad/s^2 while the position ran off by tens
+    of radians (and, in the daemon, past the joint speed limit). Now every cycle stays within
+    the speed limits and the position moves by no more than its speed allows."""
+    from pdlor.control.smoothing import JointSmoother
+
+    s = JointSmoother()
+    q0 = np.array([-2.9586, -1.8456, 2.1917, -1.9169, -1.5708, -1.3878])
+    s.reset(q0)
+    goal = q0 + np.array([0.5, 0, 0, 0, 0, 0])
+    s.set_goal_limits(1.0, 1.4)
+    for _ in range(150):
+        q_prev, _ = s.update(goal)
+    s.set_goal_limits(1e-3, 1e-3)
+    vmax = np.asarray(s.cfg.v_max_rad_s)
+    for _ in range(1500):
+        q, dq = s.update(goal)
+        assert np.all(np.isfinite(q)) and np.all(np.abs(dq) <= vmax + 1e-9)
+        assert np.all(np.abs(q - q_prev) <= vmax * 0.002 + 1e-9)
+        q_prev = q
+    assert abs(q[0] - q0[0]) < 1.5  # it slowed down near the goal instead of running away
+
+
+def test_goal_caps_below_the_minimum_are_refused():
+    from pdlor.control.smoothing import MIN_GOAL_ACCEL_RAD_S2, MIN_GOAL_SPEED_RAD_S, JointSmoother
+
+    s = JointSmoother()
+    for v, a in ((5e-324, None), (None, 1e-300), (0.5 * MIN_GOAL_SPEED_RAD_S, None), (None, 0.0)):
+        with pytest.raises(LimitViolation, match=">="):
+            s.set_goal_limits(v, a)
+    s.set_goal_limits(MIN_GOAL_SPEED_RAD_S, MIN_GOAL_ACCEL_RAD_S2)
