@@ -52,6 +52,12 @@ AXES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 
 log = logging.getLogger(__name__)
 
+try:
+    from can import CanError as _CanError
+except ImportError:  # pragma: no cover - python-can is a hard dependency; configure says so
+    class _CanError(Exception):  # type: ignore[no-redef]
+        pass
+
 
 class AtiSensorFault(ProtocolError):
     """The sensor reported a critical status bit; its gauge data must not be used."""
@@ -289,11 +295,9 @@ class AtiCanForceTorque(ForceTorqueSensor):
         return self._msg_cls(arbitration_id=self._ids[op], data=data, is_extended_id=False)
 
     def _recv(self, timeout_s: float, step: str) -> Any:
-        import can
-
         try:
             return self._bus.recv(timeout_s)
-        except (can.CanError, OSError) as e:
+        except (_CanError, OSError) as e:
             raise NotConnectedError(f"{self.name}: {step}: CAN receive failed: {e}") from e
 
     def _drop(self, kind: str, msg: Any, why: str) -> None:
@@ -348,7 +352,7 @@ class AtiCanForceTorque(ForceTorqueSensor):
         None (and a counter bump) otherwise."""
         if not msg.is_rx:
             return None  # own frame echoed by the interface
-        if msg.is_error_frame or msg.is_remote_frame or getattr(msg, "is_fd", False):
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
             self.frames_other += 1
             kind = "error" if msg.is_error_frame else ("remote" if msg.is_remote_frame else "CAN FD")
             self._drop(kind, msg, "not a classic CAN data frame")

@@ -219,7 +219,7 @@ class SimAtiNetCanOem:
         status = self.status_bits
         cal = self.calibrations.get(self.slot)
         w = np.asarray(self.wrench_source(), dtype=np.float64).reshape(6)
-        if not np.all(np.isfinite(w)):
+        if not math.isfinite(float(w @ w)):  # (also refuses |w| > 1e154: far past any gauge)
             raise ProtocolError(f"wrench source returned a non-finite wrench {w.tolist()}")
         if cal is None:
             status |= codec.Status.BAD_ACTIVE_CALIBRATION
