@@ -493,12 +493,15 @@ class RtdeServer(ThreadedTcpServer):
                 self._push(conn, snap)
 
     def _resend_loop(self) -> None:
-        """Keep every stream alive while the controller cycle stalls (stale state)."""
+        """Keep every stream alive while the controller cycle stalls (stale state). A stream
+        counts as stale after ``stale_resend_s`` or one and a half of its own periods without a
+        package, whichever is longer: a 2 Hz stream is not filled up to 10 Hz."""
         period = self.stale_resend_s
         while self._running:
             time.sleep(period / 2.0)
             now = time.monotonic()
-            stale = [c for c in self._streaming if now - c.last_send_s > period]
+            stale = [c for c in self._streaming
+                     if now - c.last_send_s > max(period, 1.5 / c.frequency_hz)]
             if stale:
                 snap, _ = self.backend.wait_cycle(0, 0.0)
                 for conn in stale:
