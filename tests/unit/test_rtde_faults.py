@@ -350,31 +350,22 @@ def test_the_listener_survives_running_out_of_file_descriptors() -> None:
     assert "served after" in r.stdout
 
 
-def test_a_slow_stream_comes_at_its_own_rate() -> None:
+def test_a_slow_stream_comes_at_its_own_rate(ctrl) -> None:  # noqa: ANN001
     """A stream asked for at 2 Hz used to arrive at 10 Hz: the thread that keeps streams
     alive while the controller cycle stalls took it for stale every 0.1 s."""
-    from pdlor.kinematics import UR10Kinematics
-
-    arm = FakeArm(fk=UR10Kinematics().fk)
-    c = Ur10Controller(Ur10ControllerConfig(rtde_port=0, dashboard_port=0, script_port=0), arm=arm,
-                       ft=FakeForceTorque())
-    c.start(realtime=True)
-    try:
-        cl = rtde(c)
-        _, payload = cl.request(rc.encode_setup_outputs(2.0, ["timestamp"]))
-        assert rc.decode_setup_reply(payload)[0] == 1
-        cl.send(rc.encode_start())
-        assert cl.recv() == (P.CONTROL_PACKAGE_START, b"\x01")
-        t0 = time.monotonic()
-        n = 0
-        cl.sock.settimeout(0.2)
-        while time.monotonic() - t0 < 2.0:
-            try:
-                cl.recv_type(P.DATA_PACKAGE)
-                n += 1
-            except TimeoutError:
-                pass
-        assert 3 <= n <= 6, f"{n} packages in 2 s at 2 Hz"
-        cl.close()
-    finally:
-        c.stop()
+    cl = rtde(ctrl)
+    _, payload = cl.request(rc.encode_setup_outputs(2.0, ["timestamp"]))
+    assert rc.decode_setup_reply(payload)[0] == 1
+    cl.send(rc.encode_start())
+    assert cl.recv() == (P.CONTROL_PACKAGE_START, b"\x01")
+    t0 = time.monotonic()
+    n = 0
+    cl.sock.settimeout(0.2)
+    while time.monotonic() - t0 < 2.0:
+        try:
+            cl.recv_type(P.DATA_PACKAGE)
+            n += 1
+        except TimeoutError:
+            pass
+    assert 3 <= n <= 6, f"{n} packages in 2 s at 2 Hz"
+    cl.close()
