@@ -263,6 +263,11 @@ class ControlPipeline:
             T_b_tool0 = kinematics.fk(q0, "tool0")
         except Exception as e:  # unknown frame names
             raise ConfigError(f"controlled_frame {self.frame!r}: {e}") from e
+        for f in c.safety.workspace_frames:  # checked here, not on the first tick (which raised)
+            try:
+                kinematics.fk(q0, f)
+            except Exception as e:  # noqa: BLE001 - unknown frame names
+                raise ConfigError(f"safety.workspace_frames: {f!r} is not a frame of the arm: {e}") from e
         T_ft_ctrl = np.linalg.inv(T_b_ft0) @ T_b_ctrl0
         self._T_tool0_ctrl = np.linalg.inv(T_b_tool0) @ T_b_ctrl0
         wcfg = dataclasses.replace(

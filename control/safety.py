@@ -122,15 +122,28 @@ class SafetyConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0.0):
                 raise ConfigError(f"{name} must be > 0, got {v}")
+        # Every limit finite: an inf or NaN limit would switch its check off (inf) or trip on
+        # every tick (NaN) without a word at start-up.
         lo, hi = np.asarray(self.workspace_min_b_m, float), np.asarray(self.workspace_max_b_m, float)
-        if lo.shape != (3,) or hi.shape != (3,) or np.any(hi <= lo):
-            raise ConfigError("workspace_min_b_m must be below workspace_max_b_m on every axis")
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) \
+                or np.any(hi <= lo):
+            raise ConfigError(f"workspace_min_b_m must be below workspace_max_b_m on every axis, both finite; "
+                              f"got {self.workspace_min_b_m}, {self.workspace_max_b_m}")
+        if not self.workspace_frames or not all(isinstance(f, str) and f for f in self.workspace_frames):
+            raise ConfigError(f"workspace_frames must name at least one frame (e.g. 'flange'), got "
+                              f"{self.workspace_frames!r}: an empty list would switch the workspace check off")
         qlo, qhi = np.asarray(self.q_min_rad, float), np.asarray(self.q_max_rad, float)
-        if qlo.shape != (6,) or qhi.shape != (6,) or np.any(qhi <= qlo):
-            raise ConfigError("q_min_rad must be below q_max_rad on every joint")
+        if qlo.shape != (6,) or qhi.shape != (6,) or not (np.all(np.isfinite(qlo)) and np.all(np.isfinite(qhi))) \
+                or np.any(qhi <= qlo):
+            raise ConfigError(f"q_min_rad must be below q_max_rad on every joint, both finite; got "
+                              f"{self.q_min_rad}, {self.q_max_rad}")
         dq = np.asarray(self.dq_max_rad_s, float)
-        if dq.shape != (6,) or np.any(~(dq > 0)):
-            raise ConfigError("dq_max_rad_s must be 6 values > 0")
+        if dq.shape != (6,) or not np.all(np.isfinite(dq)) or np.any(~(dq > 0)):
+            raise ConfigError(f"dq_max_rad_s must be 6 finite values > 0, got {self.dq_max_rad_s}")
+        k = np.asarray(self.stiffness_max, float)
+        if k.shape != (6,) or not np.all(np.isfinite(k)) or np.any(~(k > 0)):
+            raise ConfigError(f"stiffness_max must be 6 finite values > 0, got {self.stiffness_max}: a NaN cap "
+                              "would accept any stiffness")
         if not (0.0 < self.recovery_speed_scale <= 1.0):
             raise ConfigError(f"recovery_speed_scale must be in (0, 1], got {self.recovery_speed_scale}")
         for name in ("recovery_force_margin_n", "recovery_torque_margin_nm", "recovery_joint_margin_rad",
