@@ -35,6 +35,7 @@ import numpy as np
 from pdlor import messages as m
 from pdlor.drivers.base import CameraIntrinsics, RgbdFrame
 from pdlor.errors import (
+    ConfigError,
     DeviceTimeoutError,
     LifecycleError,
     LimitViolation,
@@ -65,8 +66,10 @@ def _pose7(pose: Pose | Sequence[float] | np.ndarray) -> np.ndarray:
     a = np.asarray(pose, dtype=np.float64)
     if a.shape == (4, 4):
         return Pose.from_matrix(a).as_array()
-    if a.shape != (7,) or not np.all(np.isfinite(a)):
+    if a.shape != (7,):
         raise LimitViolation(f"pose: expected a Pose, 7 values or a 4x4 matrix, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise LimitViolation(f"pose: values must be finite, got {a.tolist()}")
     return a
 
 
@@ -78,6 +81,8 @@ class RobotClient:
         self.robot_id = m.check_robot_id(robot_id)
         self.endpoints = tuple(endpoints)
         self.timeout_s = float(timeout_s)
+        if not (math.isfinite(self.timeout_s) and 0.0 < self.timeout_s <= 3600.0):
+            raise ConfigError(f"timeout_s must be in (0, 3600] s, got {timeout_s!r} (NaN or inf would wait for ever)")
         self.keys = m.keys(robot_id)
         self._shm = shared_memory
         self._session: Any = None
@@ -455,7 +460,12 @@ class RobotClient:
         pub = self._pubs.get(msg.TYPE)
         if pub is None:
             raise LimitViolation(f"{msg.TYPE.name} is not a command")
-        pub.put(msg.encode())
+        payload = msg.encode()
+        try:  # the daemon's own checks, here: a payload it would drop unanswered is refused now
+            m.decode(payload, msg.TYPE)
+        except ProtocolError as e:
+            raise LimitViolation(f"{msg.TYPE.name.lower()} not sent: {e}") from None
+        pub.put(payload)
         if not wait:
             return None
         deadline = time.monotonic() + timeout_s

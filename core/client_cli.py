@@ -55,24 +55,51 @@ def format_state(st: m.ArmStateMsg, w: m.WrenchMsg | None = None) -> str:
     return "\n".join(lines)
 
 
+def _finite(text: str) -> float:
+    v = float(text)
+    if not np.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _finite(text)
+    if v <= 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not > 0")
+    return v
+
+
+def _seconds(text: str) -> float:
+    """A duration in (0, 3600] s: NaN or inf would wait for ever."""
+    v = _positive(text)
+    if v > 3600.0:
+        raise argparse.ArgumentTypeError(f"{text!r} s is over an hour")
+    return v
+
+
+def _seconds_or_zero(text: str) -> float:
+    return 0.0 if _finite(text) == 0.0 else _seconds(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pdlor client", description="Talk to a running pdlor daemon.")
     p.add_argument("--robot-id", default=m.DEFAULT_ROBOT_ID)
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"daemon endpoint, repeatable (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--timeout-s", type=float, default=5.0, help="connect timeout (s)")
+    p.add_argument("--timeout-s", type=_seconds, default=5.0, help="connect timeout (s)")
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("info", help="print the daemon's info reply (JSON)")
     s = sub.add_parser("state", help="print the arm state and wrench")
-    s.add_argument("--follow", type=float, default=0.0, metavar="S", help="stream for S seconds and report the rate")
+    s.add_argument("--follow", type=_seconds_or_zero, default=0.0, metavar="S",
+                   help="stream for S seconds and report the rate")
     mv = sub.add_parser("move", help="move the arm (waits for arrival)")
     g = mv.add_mutually_exclusive_group(required=True)
-    g.add_argument("--joints", type=float, nargs=6, metavar="Q", help="joint target (rad)")
-    g.add_argument("--delta-joints", type=float, nargs=6, metavar="DQ", help="joint offset from now (rad)")
-    g.add_argument("--pose", type=float, nargs=7, metavar="P", help="tool0 in base: x y z (m) qx qy qz qw")
-    mv.add_argument("--speed", type=float, default=None, help="rad/s (joints) or m/s (pose)")
+    g.add_argument("--joints", type=_finite, nargs=6, metavar="Q", help="joint target (rad)")
+    g.add_argument("--delta-joints", type=_finite, nargs=6, metavar="DQ", help="joint offset from now (rad)")
+    g.add_argument("--pose", type=_finite, nargs=7, metavar="P", help="tool0 in base: x y z (m) qx qy qz qw")
+    mv.add_argument("--speed", type=_positive, default=None, help="rad/s (joints) or m/s (pose)")
     mv.add_argument("--no-wait", action="store_true")
-    mv.add_argument("--move-timeout-s", type=float, default=30.0)
+    mv.add_argument("--move-timeout-s", type=_seconds, default=30.0)
     sub.add_parser("stop", help="decelerate and hold")
     sub.add_parser("reset", help="reset a latched protective / emergency stop")
     e = sub.add_parser("estop", help="emergency stop")
@@ -116,10 +143,10 @@ def _run(r, args: argparse.Namespace) -> int:  # noqa: ANN001
         st = r.wait_state()
         wait = not args.no_wait
         if args.pose is not None:
-            r.move_pose(np.array(args.pose), speed_m_s=args.speed or 0.25, wait=wait, timeout_s=args.move_timeout_s)
+            r.move_pose(np.array(args.pose), speed_m_s=0.25 if args.speed is None else args.speed, wait=wait, timeout_s=args.move_timeout_s)
         else:
             q = np.array(args.joints) if args.joints is not None else st.q_rad + np.array(args.delta_joints)
-            r.move_joint(q, speed_rad_s=args.speed or 1.05, wait=wait, timeout_s=args.move_timeout_s)
+            r.move_joint(q, speed_rad_s=1.05 if args.speed is None else args.speed, wait=wait, timeout_s=args.move_timeout_s)
         if wait:
             time.sleep(0.01)
             print(format_state(r.state(), r.wrench()))

@@ -8,6 +8,7 @@ from a nested dict; a typo in a key, a wrong type or a missing required value ra
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -56,6 +57,8 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{path}: expected a number, got {value!r}")
+        if value != value:
+            raise ConfigError(f"{path}: nan is not a setting (TOML allows it; no pdlor setting does)")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -76,6 +79,8 @@ def from_mapping(cls: type[T], data: dict[str, Any], path: str = "") -> T:
     """Build dataclass ``cls`` from ``data``; unknown keys and bad types raise ConfigError."""
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls} is not a dataclass")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or cls.__name__}: expected a table, got {type(data).__name__} {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
@@ -93,13 +98,52 @@ def from_mapping(cls: type[T], data: dict[str, Any], path: str = "") -> T:
         raise ConfigError(f"{path or cls.__name__}: {e}") from e
 
 
-def load_toml(cls: type[T], file: str | Path, section: str | None = None) -> T:
-    """Load ``cls`` from a TOML file (optionally one top-level table of it)."""
+def read_toml(file: str | Path) -> dict[str, Any]:
+    """The parsed TOML file; ConfigError if it cannot be read, is not UTF-8 or not TOML."""
     try:
         with open(file, "rb") as f:
-            data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as e:
+            return tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"cannot read config {file}: {e}") from e
+
+
+def load_toml(cls: type[T], file: str | Path, section: str | None = None, required: bool = True) -> T:
+    """Load ``cls`` from a TOML file (optionally one top-level table of it). A missing
+    ``section`` is an error (a misspelled table name would otherwise load the defaults in
+    silence), unless ``required`` is False: then the defaults."""
+    data = read_toml(file)
     if section is not None:
-        data = data.get(section, {})
-    return from_mapping(cls, data)
+        if section not in data:
+            if required:
+                raise ConfigError(f"{file}: no [{section}] table; its tables: {sorted(data)}")
+            return from_mapping(cls, {}, section)
+        data = data[section]
+    return from_mapping(cls, data, section or "")
+
+
+def check_finite_fields(obj: Any) -> None:
+    """ConfigError naming the first float of dataclass ``obj`` (a field, or an element of a
+    tuple field, nested tuples included) that is NaN or infinite. Nested dataclasses are left to
+    their own checks. For configs whose every number must be finite: one call covers the
+    fields a per-field check would forget."""
+
+    def walk(v: Any, path: str) -> None:
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{path} must be finite, got {v!r}")
+        if isinstance(v, (tuple, list)):
+            for i, x in enumerate(v):
+                walk(x, f"{path}[{i}]")
+
+    for f in dataclasses.fields(obj):
+        walk(getattr(obj, f.name), f.name)
+
+
+def check_ranges(obj: Any, ranges: dict[str, tuple[float, float]]) -> None:
+    """ConfigError for the first field of ``obj`` named in ``ranges`` (a number, or a tuple of
+    numbers: every element) outside its ``[lo, hi]``."""
+    for name, (lo, hi) in ranges.items():
+        v = getattr(obj, name)
+        for x in (v if isinstance(v, (tuple, list)) else (v,)):
+            if not (isinstance(x, (int, float)) and not isinstance(x, bool) and lo <= x <= hi):
+                raise ConfigError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
+

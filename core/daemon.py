@@ -37,7 +37,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,12 +46,12 @@ import numpy as np
 
 from pdlor import __version__
 from pdlor import messages as m
-from pdlor.config import from_mapping
+from pdlor.config import from_mapping, read_toml
 from pdlor.control.pipeline import PipelineConfig
 from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, ProtocolError
 from pdlor.robot_loop import TICK_SECTIONS, ControlLoop, Hardware, LoopConfig, build_hardware
 from pdlor.thread_sched import CpuWakeLatency, ThreadSchedClock
-from pdlor.transport import DEFAULT_ENDPOINT, open_session
+from pdlor.transport import DEFAULT_ENDPOINT, check_endpoint, open_session
 
 _yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: None)
 
@@ -125,13 +124,14 @@ class DaemonConfig:
     """Tick periods kept for the loop statistics in the info reply."""
 
     def __post_init__(self) -> None:
-        try:
-            m.check_robot_id(self.robot_id)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        for name in ("camera_rate_hz", "intrinsics_period_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0")
+        m.check_robot_id(self.robot_id, "robot_id")
+        for name, lo, hi in (("rate_hz", 1.0, 2000.0), ("camera_rate_hz", 1e-3, 1000.0),
+                             ("safety_status_rate_hz", 1e-3, 1000.0), ("intrinsics_period_s", 1e-3, 3600.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ConfigError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
+        if type(self.stats_window) is not int or not 16 <= self.stats_window <= 10_000_000:
+            raise ConfigError(f"stats_window must be an integer in [16, 10000000] tick periods, got {self.stats_window!r}")
         if not 0.0 <= self.spin_s <= 0.01:
             raise ConfigError("spin_s must be in [0, 0.01]")
         if not 0.0 <= self.lockstep_spin_s <= 1.0:
@@ -144,6 +144,10 @@ class DaemonConfig:
             raise ConfigError("cpu_wake_latency_us must be an integer in [-1, 1000000] (-1: leave it alone)")
         if not self.listen and not self.connect:
             raise ConfigError("give at least one listen or connect endpoint")
+        for ep in self.listen:
+            check_endpoint(ep, "listen endpoint")
+        for ep in self.connect:
+            check_endpoint(ep, "connect endpoint")
         if self.clock == "lockstep" and self.hardware in ("real", "hil"):
             raise ConfigError(f"hardware {self.hardware!r} runs on the wall clock; lockstep needs sim or fake")
 
@@ -165,11 +169,7 @@ def load_config(path: str | Path | None) -> DaemonFile:
     """Read a daemon TOML file; unknown tables or keys raise ConfigError."""
     if path is None:
         return DaemonFile()
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"cannot read config {path}: {e}") from e
+    data = read_toml(path)
     unknown = sorted(set(data) - {"daemon", "pipeline", "sim", "hardware"})
     if unknown:
         raise ConfigError(f"{path}: unknown table(s) {unknown}; known: ['daemon', 'pipeline', 'sim', 'hardware']")

@@ -34,6 +34,7 @@ read in the daemon's camera thread at ``camera_rate_hz``, never on the loop thre
 from __future__ import annotations
 
 import logging
+import math
 import subprocess
 import sys
 import threading
@@ -73,12 +74,11 @@ class HilConfig:
     """How long to wait for the simulator's CAN peer and first camera intrinsics (s)."""
 
     def __post_init__(self) -> None:
-        try:
-            m.check_robot_id(self.sim_id)
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
-        if not (self.spawn_ready_timeout_s > 0 and self.connect_timeout_s > 0):
-            raise ConfigError("hil timeouts must be > 0")
+        m.check_robot_id(self.sim_id, "hil sim_id")
+        for name in ("spawn_ready_timeout_s", "connect_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 < v <= 3600.0):
+                raise ConfigError(f"hil {name} must be in (0, 3600] s, got {v!r}")
 
 
 @dataclass(frozen=True)

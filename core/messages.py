@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from pdlor.errors import ProtocolError
+from pdlor.errors import ConfigError, ProtocolError
 
 SCHEMA_VERSION = 1
 MAGIC = b"PDLR"
@@ -152,7 +152,7 @@ def frame_name(code: int) -> str:
 
 # ============================================================================ key space
 
-ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+ROBOT_ID_RE = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 DEFAULT_ROBOT_ID = "ur10"
 DEFAULT_SIM_ROBOT_ID = "ur10-sim"
 """Key space name of ``pdlor sim robot`` (the simulated cell for hardware-in-the-loop runs).
@@ -224,9 +224,11 @@ COMMAND_KEY_TYPES: dict[str, MsgType] = {
 """Command key suffix -> the only message type accepted on it."""
 
 
-def check_robot_id(robot_id: str) -> str:
-    if not isinstance(robot_id, str) or not ROBOT_ID_RE.match(robot_id):
-        raise ValueError(f"robot id {robot_id!r} must be 1-64 characters of A-Z a-z 0-9 _ -")
+def check_robot_id(robot_id: str, what: str = "robot id") -> str:
+    """``robot_id`` if it can be one level of a key expression; ConfigError (a ValueError)
+    otherwise. ``fullmatch``: ``$`` alone also matched before a trailing newline."""
+    if not isinstance(robot_id, str) or not ROBOT_ID_RE.fullmatch(robot_id):
+        raise ConfigError(f"{what} {robot_id!r} must be 1-64 characters of A-Z a-z 0-9 _ -")
     return robot_id
 
 

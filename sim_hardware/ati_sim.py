@@ -435,6 +435,18 @@ def main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if not 0 <= a.base_id <= codec.MAX_BASE_ID:
         p.error(f"--base-id must be 0..0x7F, got {a.base_id:#x}")
+    if not (math.isfinite(a.duration_s) and 0.0 <= a.duration_s <= 1e7):
+        p.error(f"--duration-s must be in [0, 1e7] s (0: until signalled), got {a.duration_s!r}")
+    if a.seed < 0:
+        p.error(f"--seed must be >= 0, got {a.seed}")
+    if not a.channel:
+        p.error("--channel must not be empty")
+    for name in ("wrench", "sine_amp", "gauge_offset"):
+        v = getattr(a, name)
+        if v is not None and not all(math.isfinite(x) for x in v):
+            p.error(f"--{name.replace('_', '-')} must be finite numbers, got {v}")
+    if not (math.isfinite(a.noise_counts) and a.noise_counts >= 0.0) or not math.isfinite(a.sine_hz):
+        p.error("--noise-counts must be finite and >= 0, --sine-hz finite")
 
     import can
 
@@ -447,7 +459,12 @@ def main(argv: list[str]) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    bus = can.Bus(interface=a.interface, channel=a.channel, ignore_config=True, **kwargs)
+    try:
+        bus = can.Bus(interface=a.interface, channel=a.channel, ignore_config=True, **kwargs)
+    except Exception as e:  # noqa: BLE001 - python-can raises what the interface raises
+        print(f"pdlor sim ati: cannot open CAN interface {a.interface!r} channel {a.channel!r}: "
+              f"{type(e).__name__}: {e}", file=sys.stderr)
+        return 1
     try:
         sim = SimAtiNetCanOem(bus, source, calibrations={0: SimCalibration.mini45_like(a.seed)},
                               serial=a.serial, firmware=a.firmware, base_id=a.base_id,

@@ -92,7 +92,7 @@ class RobotSim:
         from pdlor.sim_hardware.world import SimWorld, SimWorldConfig
         from pdlor.transport import open_session
 
-        sim_cfg = load_toml(SimWorldConfig, a.config, "sim") if a.config else SimWorldConfig()
+        sim_cfg = load_toml(SimWorldConfig, a.config, "sim", required=False) if a.config else SimWorldConfig()
         self.world = world = SimWorld(sim_cfg)
         try:
             ccfg = Ur10ControllerConfig(host=a.host, version=a.version, unlock_delay_s=a.unlock_delay_s)

@@ -117,6 +117,14 @@ class Ur10ControllerConfig:
             raise ConfigError("serial_number must be digits only (ur_rtde checks)")
         if not 0.0 < self.stale_resend_s < 2.0:
             raise ConfigError("stale_resend_s must be in (0, 2) s")
+        for name in ("rtde_port", "dashboard_port", "script_port"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not (v == -1 or 0 <= v <= 65535):
+                raise ConfigError(f"{name} must be a TCP port 0..65535 (0: any free one) or -1 (off), got {v!r}")
+        if self.rtde_port == -1:
+            raise ConfigError("rtde_port cannot be -1: the controller is reached over RTDE")
+        if not (math.isfinite(self.unlock_delay_s) and 0.0 <= self.unlock_delay_s <= 3600.0):
+            raise ConfigError(f"unlock_delay_s must be in [0, 3600] s, got {self.unlock_delay_s!r}")
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -827,8 +835,14 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(0.0005)
     from pdlor.sim_hardware.world import SimWorld, SimWorldConfig
 
-    cfg = Ur10ControllerConfig(host=a.host, rtde_port=a.rtde_port, dashboard_port=a.dashboard_port,
-                               script_port=a.script_port, version=a.version, unlock_delay_s=a.unlock_delay_s)
+    try:
+        cfg = Ur10ControllerConfig(host=a.host, rtde_port=a.rtde_port, dashboard_port=a.dashboard_port,
+                                   script_port=a.script_port, version=a.version, unlock_delay_s=a.unlock_delay_s)
+        if not (math.isfinite(a.duration_s) and 0.0 <= a.duration_s <= 1e7):
+            raise ConfigError(f"--duration-s must be in [0, 1e7] s (0: until signalled), got {a.duration_s!r}")
+    except ConfigError as e:
+        print(f"pdlor sim ur10: {e}", file=sys.stderr)
+        return 2
     stop = threading.Event()
 
     def _on_signal(signum: int, frame: object) -> None:
@@ -840,7 +854,7 @@ def main(argv: list[str] | None = None) -> int:
         ctrl = Ur10Controller(cfg, world=world)
         try:
             ctrl.start(realtime=True, rt_priority=a.rt_priority)
-        except OSError as e:
+        except (OSError, OverflowError) as e:
             print(f"pdlor sim ur10: cannot bind: {e}", file=sys.stderr)
             return 1
         print(f"pdlor sim ur10: URControl {cfg.version} on {cfg.host}: RTDE {ctrl.rtde.port}"  # type: ignore[union-attr]

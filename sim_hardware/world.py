@@ -48,6 +48,7 @@ import numpy as np
 import pybullet as pb
 
 from pdlor.clock import SteppedClock
+from pdlor.config import check_finite_fields, check_ranges
 from pdlor.errors import ConfigError, LimitViolation, NotConnectedError
 from pdlor.geometry import matrix_to_quat, quat_to_matrix
 from pdlor.kinematics import JOINT_NAMES, ToolGeometry, UR10Kinematics, resolved_urdf_path
@@ -209,6 +210,25 @@ class SimWorldConfig:
     """Peg/hole geometry of the hosted contact cell (Table 2; ``polygon_sides``, ``chamfer_m``)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)
+        inf = math.inf
+        check_ranges(self, {
+            "gravity_m_s2": (0.0, 100.0), "solver_iterations": (1, 10_000),
+            "joint_position_gain": (1e-6, 10.0), "joint_velocity_gain": (1e-6, 10.0),
+            "joint_force_limit_nm": (1e-3, 1e5), "ft_body_mass_kg": (1e-6, 100.0),
+            "flange_mass_kg": (1e-6, 100.0), "peg_mass_kg": (1e-6, 100.0), "flange_radius_m": (1e-4, 1.0),
+            "peg_diameter_m": (1e-4, 1.0), "hole_diameter_m": (1e-4, 1.0), "hole_depth_m": (1e-4, 1.0),
+            "tool_flange_thickness_m": (1e-4, 1.0), "camera_width_px": (16, 4096), "camera_height_px": (16, 4096),
+            "camera_hfov_deg": (1.0, 170.0), "camera_near_m": (1e-4, inf), "camera_far_m": (1e-3, inf),
+            "depth_min_m": (0.0, inf), "depth_max_m": (1e-3, inf), "depth_noise_z2_1_m": (0.0, 1.0),
+            "depth_unit_m": (0.0, 0.1), "ft_noise_force_std_n": (0.0, 1e3), "ft_noise_torque_std_nm": (0.0, 1e3),
+            "servo_accel_limit_rad_s2": (1e-3, 1e4), "servo_blend_s": (1e-5, 1.0),
+            "protective_stop_decel_rad_s2": (1e-3, 1e4), "move_pose_rot_speed_rad_s": (1e-4, 100.0),
+            "move_pose_rot_accel_rad_s2": (1e-4, 1e4), "move_pose_waypoint_dt_s": (1e-4, 1.0),
+            "seed": (0, 2**63 - 1),
+        })
+        if self.camera_near_m >= self.camera_far_m or self.depth_min_m >= self.depth_max_m:
+            raise ConfigError("camera_near_m must be below camera_far_m, and depth_min_m below depth_max_m")
         if not (0.0 < self.physics_dt_s <= 0.01):
             raise ConfigError(f"physics_dt_s must be in (0, 0.01], got {self.physics_dt_s}")
         if len(self.q_home_rad) != 6 or len(self.joint_force_limit_nm) != 6:

@@ -194,6 +194,25 @@ def test_malformed_payloads_on_every_command_key_are_counted_and_survived(rt_dae
     assert after["last_malformed_reason"]
 
 
+def test_the_client_refuses_commands_the_daemon_would_drop_unanswered(rt_daemon) -> None:
+    """A NaN speed or a zero quaternion used to be sent, dropped by the daemon's decoder
+    without an acknowledgement, and reported as 'no acknowledgement within 2 s'."""
+    from pdlor.errors import LimitViolation
+
+    with rt_daemon.client() as c:
+        st = c.wait_state()
+        before = c.info()["counters"]["malformed"]
+        t0 = time.monotonic()
+        with pytest.raises(LimitViolation, match="not sent"):
+            c.move_joint(st.q_rad, speed_rad_s=float("nan"), wait=True)
+        with pytest.raises(LimitViolation, match="not sent"):
+            c.move_pose(np.array([0.4, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0]), wait=True)
+        with pytest.raises(LimitViolation):
+            c.servo_joint([0.0, 0.0, float("inf"), 0.0, 0.0, 0.0])
+        assert time.monotonic() - t0 < 1.0  # refused at once, not after an ack timeout
+        assert c.info()["counters"]["malformed"] == before  # nothing reached the daemon
+
+
 def test_emergency_stop_latches_until_reset(rt_daemon) -> None:
     with rt_daemon.client() as c:
         st = c.wait_state()

@@ -27,7 +27,7 @@ def test_example_config_loads() -> None:
     ("[deamon]\nrate_hz = 500\n", "deamon"),
     ("[pipeline.safety]\nforce_limit = 5\n", "force_limit"),
     ("[daemon]\nclock = 'fast'\n", "fast"),
-    ("[daemon]\nrobot_id = 'a/b'\n", "robot id"),
+    ("[daemon]\nrobot_id = 'a/b'\n", "robot_id 'a/b' must be"),
     ("[daemon]\ncpu_wake_latency_us = -2\n", "cpu_wake_latency_us"),
     ("[daemon]\ncpu_wake_latency_us = 1.5\n", "cpu_wake_latency_us"),
     ("[daemon]\nlockstep_spin_s = -0.001\n", "lockstep_spin_s"),
