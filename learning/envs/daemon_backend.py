@@ -383,13 +383,14 @@ class DaemonBackend(EpisodeTask):
         self.stats["ticks"] += n_ticks
         return r
 
-    def _target_command(self) -> Any:
-        """TargetPose for the current reference, or None when it did not change."""
+    def _target_command(self) -> tuple[Any, np.ndarray]:
+        """(TargetPose for the current reference, or None when it did not change; the reference).
+        The caller records the reference as sent only once the daemon took the step: a refused
+        target must be sent again, not taken as the daemon's."""
         T = self._reference()
         if self._last_target is not None and np.array_equal(T, self._last_target):
-            return None
-        self._last_target = T
-        return self._m.TargetPose(_pose7(self._to_base(T) @ self.T_flange_tool0))
+            return None, T
+        return self._m.TargetPose(_pose7(self._to_base(T) @ self.T_flange_tool0)), T
 
     def run_policy_step(self, action: np.ndarray) -> dict[str, Any]:
         m = self._m
@@ -403,13 +404,17 @@ class DaemonBackend(EpisodeTask):
             n = min(self.ticks_per_query, self.n_ctrl - done)
             for _ in range(n):
                 self._advance_reference()
-            reply = self._query(n, self._target_command())
+            cmd, T_sent = self._target_command()
+            reply = self._query(n, cmd)
+            if cmd is not None:
+                self._last_target = T_sent
             done += n
             failed = acc.add(self._ext_ft(reply)) or reply.safety.latched
         acc.failed = acc.failed or bool(reply.safety.latched)
         self._last_reply = reply
         T = self._flange_cell(reply.arm)
-        return acc.result(T, self._tip_depths_for(T), self.geometry.peg_length_m)
+        return acc.result(T, self._tip_depths_for(T), self.geometry.peg_length_m, self._tip_offsets_for(T),
+                          0.5 * self.geometry.hole_diameter_m)
 
     def observe(self) -> dict[str, Any]:
         r = self._last_reply

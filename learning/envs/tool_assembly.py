@@ -44,8 +44,8 @@ simulated UR10 world hosts the cell, over Zenoh; its module docstring lists how 
 Both run the task through :class:`EpisodeTask` and :class:`StepAccumulator`: one code path for
 sampling, the insertion drive, peg depths, failure checks and statistics.
 
-Termination: success (every peg within ``success_depth_tolerance_m`` of full depth, 14.4 mm, with
-|F| < force limit and |T| < torque limit) or failure (|F| or |T| of the compensated wrench over
+Termination: success (every peg within ``success_depth_tolerance_m`` of full depth, 14.4 mm, its
+tip inside its hole's bore, with |F| < force limit and |T| < torque limit) or failure (|F| or |T| of the compensated wrench over
 its limit at any control step). Truncation: ``max_episode_steps`` (100) reached.
 """
 
@@ -59,9 +59,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from pdlor.config import check_finite_fields, check_ranges
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
-from pdlor.errors import ConfigError, LimitViolation
+from pdlor.errors import ConfigError, LifecycleError, LimitViolation
 from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
 
 Task = Literal["single-tool", "multi-tool"]
@@ -129,6 +130,18 @@ class ToolAssemblyConfig:
     def __post_init__(self) -> None:
         if self.task not in ("single-tool", "multi-tool"):
             raise ConfigError(f"task must be 'single-tool' or 'multi-tool', got {self.task!r}")
+        check_finite_fields(self)
+        check_ranges(self, {
+            "n_tools": (1, 20), "rack_spacing_m": (0.05, 10.0), "tool_position_jitter_m": (0.0, 0.1),
+            "tool_yaw_jitter_rad": (0.0, math.pi), "handoff_position_error_m": (0.0, 0.1),
+            "handoff_orientation_error_rad": (0.0, 0.5), "handoff_height_m": (0.0, 0.1),
+            "insertion_overtravel_m": (0.0, 0.1), "insertion_speed_m_s": (1e-5, 1.0), "max_episode_steps": (1, 10**7),
+            "policy_dt_s": (1e-4, 10.0), "control_dt_s": (1e-4, 1.0), "force_limit_n": (1e-3, 1e4),
+            "torque_limit_nm": (1e-4, 1e3), "success_depth_tolerance_m": (0.0, 0.0144),
+            "goal_position_tolerance_m": (1e-6, 0.1), "goal_rotation_tolerance_rad": (1e-6, 1.0),
+            "obs_position_scale_m": (1e-6, 1.0), "obs_rotation_scale_rad": (1e-6, 10.0), "time_step_s": (1e-5, 0.01),
+            "solver_iterations": (1, 100_000), "solver_residual_threshold_m_s": (0.0, 1.0), "hole_polygon_sides": (3, 256),
+        })
         n = self.policy_dt_s / self.control_dt_s
         if abs(n - round(n)) > 1e-9 or n < 1:
             raise ConfigError("policy_dt_s must be a whole multiple of control_dt_s")
@@ -176,6 +189,11 @@ def _tool_matrix(position_m: tuple[float, float, float], yaw_rad: float = 0.0) -
     return T
 
 
+MAX_REFERENCE_OFFSET_M = 0.1
+"""Largest reference shift :meth:`Backend.set_reference_offset` takes (m): a search pattern's
+reach is millimetres to a few centimetres; 1e200 used to be stored and wedge the episode."""
+
+
 class StepAccumulator:
     """Per-control-step bookkeeping of one policy step, shared by both backends: failure (|F| or
     |T| of the external wrench at the sensor over its limit, or a non-finite wrench), peaks and
@@ -206,16 +224,21 @@ class StepAccumulator:
             self.failed = True
         return self.failed
 
-    def result(self, T_flange: np.ndarray, depths: np.ndarray, full_depth_m: float) -> dict[str, Any]:
+    def result(self, T_flange: np.ndarray, depths: np.ndarray, full_depth_m: float,
+               offsets: np.ndarray, bore_radius_m: float) -> dict[str, Any]:
+        """``depths``: each peg tip's depth below the tool face; ``offsets``: its radial
+        distance from its hole's axis. Inserted means deep enough *and* inside the bore: a
+        peg that missed the tool altogether also drops below the face plane, in free air."""
         cfg, ext = self.cfg, self.ext
-        inserted = bool(np.all(depths > full_depth_m - cfg.success_depth_tolerance_m))
+        inserted = bool(np.all(depths > full_depth_m - cfg.success_depth_tolerance_m)
+                        and np.all(offsets < bore_radius_m))
         f_now = float(np.linalg.norm(ext[:3]))
         t_now = float(np.linalg.norm(ext[3:]))
         success = (not self.failed and inserted and f_now < cfg.force_limit_n
                    and t_now < cfg.torque_limit_nm)
         return {
             "T_flange": T_flange, "wrench_ext_ft": ext, "failed": self.failed,
-            "success": success, "peg_depths_m": depths, "peak_abs_fz_n": self.peak_f,
+            "success": success, "peg_depths_m": depths, "peg_offsets_m": offsets, "peak_abs_fz_n": self.peak_f,
             "peak_abs_tz_nm": self.peak_t, "peak_f_n": self.peak_fn, "peak_t_nm": self.peak_tn,
             "mean_abs_fz_n": self.sum_fz / self.n_ctrl,
             "mean_abs_tz_nm": self.sum_tz / self.n_ctrl,
@@ -311,6 +334,15 @@ class EpisodeTask:
         T = self.T_tool
         return -(T[:3, :3].T @ (tips - T[:3, 3]).T).T[:, 2]
 
+    def _tip_offsets_for(self, T_cell_flange: np.ndarray) -> np.ndarray:
+        """Radial distance of each peg tip from its hole's axis in the episode tool (m)."""
+        from pdlor.sim_hardware.tool_geometry import tool_hole_positions_m
+
+        T = self.T_tool
+        tips_t = (T[:3, :3].T @ (self._peg_tips_for(T_cell_flange) - T[:3, 3]).T).T
+        holes = np.asarray(tool_hole_positions_m(self.tool_geometry.peg_positions_m))
+        return np.linalg.norm(tips_t[:, :2] - holes, axis=1)
+
     def _peg_tips_for(self, T_cell_flange: np.ndarray) -> np.ndarray:
         L = self.geometry.peg_length_m
         local = np.column_stack([self.peg_xy_m, np.full(len(self.peg_xy_m), L)])
@@ -331,9 +363,14 @@ class EpisodeTask:
         return T
 
     def _store_reference_offset(self, offset_b_m: np.ndarray, rotvec_b_rad: np.ndarray | None) -> None:
-        off = np.asarray(offset_b_m, dtype=np.float64)
-        if off.shape != (3,) or not np.all(np.isfinite(off)):
-            raise LimitViolation(f"reference offset must be 3 finite values (m), got {offset_b_m!r}")
+        try:
+            off = np.asarray(offset_b_m, dtype=np.float64)
+        except (TypeError, ValueError):
+            off = np.full(1, np.nan)
+        if off.shape != (3,) or not np.all(np.isfinite(off)) or not np.all(np.abs(off) <= MAX_REFERENCE_OFFSET_M) \
+                or float(np.linalg.norm(off)) > MAX_REFERENCE_OFFSET_M:
+            raise LimitViolation(f"reference offset must be 3 finite values within {MAX_REFERENCE_OFFSET_M:g} m "
+                                 f"(a search pattern's shift), got {offset_b_m!r}")
         if rotvec_b_rad is not None:
             rv = np.asarray(rotvec_b_rad, dtype=np.float64)
             if rv.shape != (3,) or not np.all(np.isfinite(rv)) or np.linalg.norm(rv) > 0.2:
@@ -377,8 +414,13 @@ class InProcessBackend(EpisodeTask):
         """Shift the admittance reference (scripted search policies only): translation
         ``offset_b_m`` (3,) m and, if given, a rotation ``rotvec_b_rad`` (3,) rad applied on the
         left of the start orientation (base/cell axes)."""
+        old_off, old_rot = self.reference_offset_b.copy(), self.reference_rot_b.copy()
         self._store_reference_offset(offset_b_m, rotvec_b_rad)
-        self.ctrl.set_reference(self._reference())
+        try:
+            self.ctrl.set_reference(self._reference())
+        except Exception:
+            self.reference_offset_b[:], self.reference_rot_b = old_off, old_rot  # changes nothing
+            raise
 
     def robot_state(self) -> dict[str, np.ndarray]:
         """What the robot itself knows (forward kinematics and its own controller), for scripted
@@ -404,7 +446,8 @@ class InProcessBackend(EpisodeTask):
             c.step_physics(self.n_sub)
             if acc.add(c.wrench_ft - c.payload_weight_ft()):
                 break
-        return acc.result(c.flange_pose_cell(), c.peg_depths_m(self.tool_index), c.geometry.peg_length_m)
+        return acc.result(c.flange_pose_cell(), c.peg_depths_m(self.tool_index), c.geometry.peg_length_m,
+                          c.peg_offsets_m(self.tool_index), 0.5 * c.geometry.hole_diameter_m)
 
     def observe(self) -> dict[str, Any]:
         c = self.cell
@@ -452,7 +495,10 @@ class ToolAssemblyEnv(gym.Env):
         base = config or ToolAssemblyConfig()
         import dataclasses
 
-        self.cfg = dataclasses.replace(base, task=task, **overrides)
+        try:
+            self.cfg = dataclasses.replace(base, task=task, **overrides)
+        except TypeError as e:  # an unknown override
+            raise ConfigError(f"ToolAssemblyEnv: {e}; the overrides are fields of ToolAssemblyConfig") from None
         opts: dict[str, Any] = {}
         if backend == "daemon":
             opts = {"endpoint": daemon_endpoint, "robot_id": robot_id, "spawn": spawn_daemon,
@@ -470,6 +516,7 @@ class ToolAssemblyEnv(gym.Env):
         self.action_space = spaces.Box(0.0, 1.0, (6,), np.float32)
         self._steps = 0
         self._stats = _EpisodeStats()
+        self._episode_open = False
 
     # -------------------------------------------------------------- helpers
     def _pose6(self, T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
@@ -493,12 +540,22 @@ class ToolAssemblyEnv(gym.Env):
         self.backend.reset_episode(self.np_random)
         self._steps = 0
         self._stats = _EpisodeStats()
+        self._episode_open = True
         o = self.backend.observe()
         obs = self._obs(o["T_flange"], o["wrench_ext_ft"])
         return obs, {"tool_index": self.backend.tool_index, "is_success": False}
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(6), 0.0, 1.0)
+        if not self._episode_open:
+            raise LifecycleError("step() needs reset() first" if self._steps == 0 else
+                                 "the episode has ended (terminated or truncated): call reset()")
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            a = np.full(1, np.nan)
+        if a.shape != (6,) or not np.all(np.isfinite(a)):
+            raise LimitViolation(f"action must be 6 finite stiffness values in [0, 1], got {action!r}")
+        a = np.clip(a, 0.0, 1.0)
         r = self.backend.run_policy_step(a)
         self._steps += 1
         obs = self._obs(r["T_flange"], r["wrench_ext_ft"])
@@ -507,7 +564,7 @@ class ToolAssemblyEnv(gym.Env):
         success, failed = bool(r["success"]), bool(r["failed"])
         info = {
             "is_success": success, "failure": failed, "tool_index": self.backend.tool_index,
-            "peg_depths_m": r["peg_depths_m"],
+            "peg_depths_m": r["peg_depths_m"], "peg_offsets_m": r["peg_offsets_m"],
         }
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         s.ret += reward
@@ -515,6 +572,7 @@ class ToolAssemblyEnv(gym.Env):
         truncated = (not terminated) and self._steps >= self.cfg.max_episode_steps
         if terminated or truncated:
             info["episode_stats"] = s.summary(success, failed, self._steps)
+            self._episode_open = False
         return obs, reward, terminated, truncated, info
 
     def compute_reward(self, achieved_goal, desired_goal, info):

@@ -253,3 +253,68 @@ def test_scripted_spiral_policy_inserts_three_pegs():
             assert i["episode_stats"]["peak_t_nm"] < e.cfg.torque_limit_nm
     finally:
         e.close()
+
+
+# ---------------------------------------------------------------- found by fuzzing (2026-12-15)
+
+
+def test_a_peg_that_misses_the_tool_is_not_a_success():
+    """A 10 cm hand-off error puts the peg (seed 0) 80 mm from its hole, off the 45 mm tool
+    face, and it sinks its full length in free air. Success used to look at depth alone and
+    ended this episode as inserted once the peg was 14.4 mm below the face plane."""
+    e = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.1, handoff_orientation_error_rad=0.0)
+    try:
+        e.reset(seed=0)
+        for _ in range(e.cfg.max_episode_steps):
+            _, rew, term, trunc, info = e.step(np.full(6, 0.2, np.float32))
+            if term or trunc:
+                break
+        assert np.all(info["peg_depths_m"] > 0.0144 - e.cfg.success_depth_tolerance_m)  # deep...
+        assert np.all(info["peg_offsets_m"] > 0.045)  # ...but off the tool
+        assert not info["is_success"] and trunc and not term and rew == -1.0
+    finally:
+        e.close()
+
+
+def test_the_episode_lifecycle_and_actions_are_checked():
+    from pdlor.errors import LifecycleError
+
+    e = ToolAssemblyEnv(one_peg=True, handoff_position_error_m=0.0, handoff_orientation_error_rad=0.0,
+                        max_episode_steps=2)
+    try:
+        with pytest.raises(LifecycleError, match="reset"):
+            e.step(np.zeros(6, np.float32))  # used to run on an uninitialised episode
+        e.reset(seed=0)
+        for bad in (np.zeros(5), np.zeros((6, 1)), np.full(6, np.nan), [0.1] * 5 + [np.inf], "abcdef", None):
+            with pytest.raises(LimitViolation, match="action"):
+                e.step(bad)
+        for _ in range(2):
+            _, _, term, trunc, _ = e.step(np.full(6, 0.5, np.float32))
+        assert trunc or term
+        with pytest.raises(LifecycleError, match="ended"):
+            e.step(np.full(6, 0.5, np.float32))
+        e.reset(seed=1)
+        e.step(np.full(6, 0.5, np.float32))  # a reset opens the next one
+    finally:
+        e.close()
+
+
+def test_an_absurd_reference_offset_is_refused_and_the_episode_goes_on(env):
+    env.reset(seed=0)
+    ref0 = env.unwrapped.robot_state()["T_reference"]
+    for bad in ([1e200, 0.0, 0.0], [0.2, 0.0, 0.0], "xyz"):
+        with pytest.raises(LimitViolation, match="reference offset"):
+            env.unwrapped.set_reference_offset(bad)
+    assert np.array_equal(env.unwrapped.robot_state()["T_reference"], ref0)
+    env.step(np.full(6, 0.5, np.float32))  # used to raise on every later step
+
+
+def test_task_settings_are_checked():
+    from pdlor.errors import ConfigError
+
+    for kw in ({"force_limit_n": math.nan}, {"control_dt_s": 0.0}, {"policy_dt_s": math.inf},
+               {"handoff_position_error_m": -1.0}, {"hole_polygon_sides": 0}):
+        with pytest.raises(ConfigError):
+            ToolAssemblyConfig(**kw)
+    with pytest.raises(ConfigError, match="overrides"):
+        ToolAssemblyEnv(no_such_setting=1)
