@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -55,6 +57,18 @@ _ERROR_TYPES: dict[int, type[PdlorError]] = {
     m.ErrorCode.REJECTED: LimitViolation,
     m.ErrorCode.INTERNAL: PdlorError,
 }
+
+
+def _timeout(t: float, name: str = "timeout_s") -> float:
+    """A wait's length: finite and in (0, 1 day]. NaN made every ``left <= 0`` check false and
+    ``wait(NaN)`` never return: the call hung for ever."""
+    try:
+        v = float(t)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and 0.0 < v <= 86400.0):
+        raise LimitViolation(f"{name} must be a finite number of seconds in (0, 86400], got {t!r}")
+    return v
 
 
 def _pose7(pose: Pose | Sequence[float] | np.ndarray) -> np.ndarray:
@@ -285,7 +299,7 @@ class RobotClient:
         """The daemon's info reply (model, versions, schema, rates, clock mode, key space,
         counters, loop statistics): a fresh query."""
         self._require_open()
-        self._info = self._query_info(timeout_s or self.timeout_s)
+        self._info = self._query_info(self.timeout_s if timeout_s is None else _timeout(timeout_s))
         return self._info
 
     def _require_open(self) -> None:
@@ -298,7 +312,7 @@ class RobotClient:
 
     def wait_state(self, timeout_s: float = 2.0, newer_than_tick: int | None = None) -> m.ArmStateMsg:
         """Block for an arm state (newer than tick ``newer_than_tick`` if given)."""
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + _timeout(timeout_s)
         with self._state_cond:
             while self._state is None or (newer_than_tick is not None and self._state.tick <= newer_than_tick):
                 left = deadline - time.monotonic()
@@ -318,7 +332,7 @@ class RobotClient:
         state -> command round trip (``bench_roundtrip.py --client-wait spin``), at the price
         of a core. Raises DeviceTimeoutError when no new state comes in time."""
         last = self._next_last if self._next_last is not None else self._state
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + _timeout(timeout_s)
         if busy_wait:
             while True:
                 st = self._state
@@ -369,7 +383,7 @@ class RobotClient:
 
     def wait_until(self, predicate: Callable[[m.ArmStateMsg], bool], timeout_s: float = 10.0) -> m.ArmStateMsg:
         """Block until an arm state satisfies ``predicate``; DeviceTimeoutError otherwise."""
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + _timeout(timeout_s)
         with self._state_cond:
             while True:
                 st = self._state
@@ -426,7 +440,7 @@ class RobotClient:
         (newer than sequence ``newer_than`` if given). The first call subscribes to the camera
         keys; in lockstep ask for frames with ``step(..., render=True)``."""
         self.subscribe_camera()
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + _timeout(timeout_s)
         with self._frame_cond:
             while self._latest_frame is None or (newer_than is not None and self._latest_frame.sequence <= newer_than):
                 left = deadline - time.monotonic()
@@ -452,6 +466,10 @@ class RobotClient:
         state its command answers: the daemon then measures from when it published that
         state (``state_to_command_latency``: the observation -> action time)."""
         self._require_open()
+        if not isinstance(msg, m.Message):
+            raise LimitViolation(f"command: expected a pdlor message, got {type(msg).__name__}")
+        if wait:
+            timeout_s = _timeout(timeout_s)  # before anything is sent
         seq = self._next_seq()
         stamp = time.monotonic() if stamp_s is None else float(stamp_s)
         if not math.isfinite(stamp):
@@ -460,15 +478,15 @@ class RobotClient:
         pub = self._pubs.get(msg.TYPE)
         if pub is None:
             raise LimitViolation(f"{msg.TYPE.name} is not a command")
-        payload = msg.encode()
         try:  # the daemon's own checks, here: a payload it would drop unanswered is refused now
+            payload = msg.encode()
             m.decode(payload, msg.TYPE)
-        except ProtocolError as e:
+        except (ProtocolError, struct.error, TypeError, ValueError, AttributeError, OverflowError) as e:
             raise LimitViolation(f"{msg.TYPE.name.lower()} not sent: {e}") from None
         pub.put(payload)
         if not wait:
             return None
-        deadline = time.monotonic() + timeout_s
+        deadline = time.monotonic() + _timeout(timeout_s)
         key = (int(msg.TYPE), seq)
         with self._ack_cond:
             while key not in self._acks:
@@ -491,6 +509,8 @@ class RobotClient:
                    wait: bool = False, timeout_s: float = 30.0, tol_rad: float = 2e-3) -> m.CommandAck | None:
         """Jerk-limited joint move to ``q_rad`` (position controller). ``wait``: block until
         the daemon accepted it and the arm arrived within ``tol_rad`` at rest."""
+        if wait:
+            _timeout(timeout_s)  # before the move is sent
         q = np.asarray(q_rad, dtype=np.float64)
         ack = self.command(m.MoveJoint(q, speed_rad_s, accel_rad_s2), wait=wait)
         if wait:
@@ -503,6 +523,8 @@ class RobotClient:
                   tol_m: float = 1e-3) -> m.CommandAck | None:
         """Move tool0 to ``pose_b`` (``T_base_tool0``: a Pose, [x y z qx qy qz qw] or 4x4);
         solved by the daemon's IK (rejected if unreachable). ``wait``: until arrived."""
+        if wait:
+            _timeout(timeout_s)  # before the move is sent
         p = _pose7(pose_b)
         ack = self.command(m.MovePose(p, speed_m_s, accel_m_s2), wait=wait)
         if wait:
@@ -564,7 +586,7 @@ class RobotClient:
             req = m.ResetRequest(0)
         import zenoh
 
-        for r in self._session.get(self.keys.reset, payload=req.encode(), timeout=timeout_s,
+        for r in self._session.get(self.keys.reset, payload=req.encode(), timeout=_timeout(timeout_s),
                                    consolidation=zenoh.ConsolidationMode.NONE):
             if r.ok is None:
                 continue
@@ -582,6 +604,13 @@ class RobotClient:
         the state after them. Raises LifecycleError on a realtime daemon, LimitViolation when
         the command was rejected (nothing stepped then)."""
         self._require_open()
+        if isinstance(n_ticks, bool) or not isinstance(n_ticks, numbers.Integral) \
+                or not 1 <= n_ticks <= m.MAX_STEP_TICKS:
+            raise LimitViolation(f"step: n_ticks must be an integer in 1..{m.MAX_STEP_TICKS}, got {n_ticks!r}")
+        if command is not None and not isinstance(command, m.Message):
+            raise LimitViolation(f"step: command must be a pdlor message, got {type(command).__name__}")
+        if timeout_s is not None:
+            timeout_s = _timeout(timeout_s)
         if command is not None:
             command = dataclasses.replace(command, seq=self._next_seq())
         req = m.StepRequest(int(n_ticks), command, time.monotonic(), self._next_seq(),

@@ -213,6 +213,29 @@ def test_the_client_refuses_commands_the_daemon_would_drop_unanswered(rt_daemon)
         assert c.info()["counters"]["malformed"] == before  # nothing reached the daemon
 
 
+def test_client_waits_refuse_nan_timeouts_and_step_checks_its_arguments(ls_daemon) -> None:
+    """A NaN timeout made every wait's 'left <= 0' false and cond.wait(NaN) never return: the
+    call hung for ever. step(1.5) was truncated to 1, step(-1) raised struct.error."""
+    from pdlor.errors import LimitViolation
+
+    with ls_daemon.client() as c:
+        c.step(1)
+        for call in (lambda: c.wait_state(timeout_s=float("nan")), lambda: c.next_state(timeout_s=float("inf")),
+                     lambda: c.wait_until(lambda s: False, timeout_s=float("nan")),
+                     lambda: c.info(timeout_s=-1.0), lambda: c.step(1, timeout_s=float("nan")),
+                     lambda: c.reset_world(timeout_s=0.0), lambda: c.command(m.Stop(1.0), wait=True, timeout_s=float("nan"))):
+            with pytest.raises(LimitViolation, match="timeout_s"):
+                call()
+        for n in (1.5, -1, 0, 2**33, "5", True):
+            with pytest.raises(LimitViolation, match="n_ticks"):
+                c.step(n)
+        with pytest.raises(LimitViolation, match="pdlor message"):
+            c.command("stop")  # type: ignore[arg-type]
+        with pytest.raises(LimitViolation, match="not sent"):
+            c.select_controller(-1)  # struct.error before
+        assert c.step(2).arm.tick > 0  # still serving
+
+
 def test_emergency_stop_latches_until_reset(rt_daemon) -> None:
     with rt_daemon.client() as c:
         st = c.wait_state()
