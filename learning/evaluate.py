@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 
@@ -60,19 +61,34 @@ def evaluate(task: str, policy_name: str, episodes: int, seed: int, **env_kwargs
     }
 
 
+def _at_least(lo: int):  # noqa: ANN202 - an argparse type
+    def parse(text: str) -> int:
+        v = int(text)
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{text} is below {lo}")
+        return v
+    return parse
+
+
+def _millimetres(text: str) -> float:
+    v = float(text)
+    if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+        raise argparse.ArgumentTypeError(f"{text} is not in [0, 100] mm")
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m pdlor.learning.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", choices=["single-tool", "multi-tool"], default="single-tool")
-    p.add_argument("--policy", default="spiral",
-                   help="spiral | fixed-low | fixed-mid | fixed-high")
-    p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--policy", default="spiral", choices=["spiral", "fixed-low", "fixed-mid", "fixed-high"])
+    p.add_argument("--episodes", type=_at_least(1), default=200)
+    p.add_argument("--seed", type=_at_least(0), default=0)
     p.add_argument("--one-peg", action="store_true", help="single central peg (fast variant)")
-    p.add_argument("--max-episode-steps", type=int, default=None,
+    p.add_argument("--max-episode-steps", type=_at_least(1), default=None,
                    help="diagnostic only: override the task's 100 policy steps")
-    p.add_argument("--handoff-error-mm", type=float, default=None,
-                   help="diagnostic only: override the 2 mm hand-off position error")
+    p.add_argument("--handoff-error-mm", type=_millimetres, default=None,
+                   help="diagnostic only: override the 2 mm hand-off position error (0-100 mm)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args(argv)
     kw: dict = {"one_peg": a.one_peg}

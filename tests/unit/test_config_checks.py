@@ -116,3 +116,15 @@ def test_simulator_command_lines_are_checked(capsys):
         with pytest.raises(SystemExit) as e:
             ati_sim.main(argv)
         assert e.value.code == 2
+
+
+def test_the_evaluation_command_line_is_checked():
+    """--episodes 0 was an IndexError after the run, an unknown policy a traceback, and a
+    negative or NaN hand-off error was taken (NaN failed mid-run)."""
+    from pdlor.learning.evaluate import main
+
+    for argv in (["--episodes", "0"], ["--episodes", "-1"], ["--policy", "bogus"], ["--seed", "-5"],
+                 ["--handoff-error-mm", "nan"], ["--handoff-error-mm", "-1"], ["--max-episode-steps", "0"]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2, argv
