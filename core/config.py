@@ -43,6 +43,10 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         if value not in typing.get_args(tp):
             raise ConfigError(f"{path}: {value!r} is not one of {typing.get_args(tp)}")
         return value
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a table, got {type(value).__name__} {value!r}")
+        return value
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: expected a list, got {type(value).__name__}")

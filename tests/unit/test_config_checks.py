@@ -128,3 +128,14 @@ def test_the_evaluation_command_line_is_checked():
         with pytest.raises(SystemExit) as e:
             main(argv)
         assert e.value.code == 2, argv
+
+
+def test_a_table_setting_must_be_a_table():
+    """bus_options = "x" was taken, and the daemon failed later inside can.Bus(**options)."""
+    from pdlor.config import from_mapping
+    from pdlor.drivers.ati_can import AtiCanConfig
+
+    with pytest.raises(ConfigError, match="bus_options: expected a table"):
+        from_mapping(AtiCanConfig, {"bus_options": "x"})
+    assert from_mapping(AtiCanConfig, {"bus_options": {"receive_own_messages": True}}).bus_options == {
+        "receive_own_messages": True}
