@@ -41,6 +41,7 @@ from typing import Literal
 
 import numpy as np
 
+from pdlor.config import check_finite_fields
 from pdlor.control._fast import all_finite, rotvec_to_matrix
 from pdlor.control._fast import matrix_to_rotvec as _rotvec_of
 from pdlor.errors import ConfigError, LimitViolation
@@ -137,6 +138,7 @@ class AdmittanceConfig:
     point) or 'ctrl' (the reference pose's own axes, i.e. tool axes)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         _vec6("mass_kg_or_kgm2", self.mass_kg_or_kgm2, positive=True)
         kmin = _vec6("k_min", self.k_min, positive=True)
         kmax = _vec6("k_max", self.k_max, positive=True)

@@ -28,6 +28,7 @@ from typing import Literal
 
 import numpy as np
 
+from pdlor.config import check_finite_fields
 from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.errors import ConfigError
@@ -56,6 +57,7 @@ class PdForceConfig:
     the commanded orientation) or 'ctrl'."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         if self.insertion_axis not in _AXES:
             raise ConfigError(f"insertion_axis must be x, y or z, got {self.insertion_axis!r}")
         for name in ("kp_m_s_per_n", "max_speed_m_s"):

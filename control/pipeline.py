@@ -46,6 +46,7 @@ from typing import Literal, Protocol
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
+from pdlor.config import check_finite_fields
 from pdlor.control import _fast
 from pdlor.control._fast import all_finite
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
@@ -123,6 +124,7 @@ class PipelineConfig:
     """See :attr:`linear_check_step_m` (rad)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         if not (np.isfinite(self.control_dt_s) and self.control_dt_s > 0):
             raise ConfigError(f"control_dt_s must be > 0, got {self.control_dt_s}")
         if self.admittance.offset_axes != self.wrench.output_axes:

@@ -49,6 +49,7 @@ from ruckig import (
     Synchronization,
 )
 
+from pdlor.config import check_finite_fields
 from pdlor.control._fast import all_finite
 from pdlor.control.safety import UR10_DQ_MAX_RAD_S
 from pdlor.errors import ConfigError, LimitViolation
@@ -102,6 +103,7 @@ class SmootherConfig:
     """track(): clip of the stream speed estimate, as a fraction of v_max."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         if not (np.isfinite(self.dt_s) and self.dt_s > 0):
             raise ConfigError(f"dt_s must be > 0, got {self.dt_s}")
         for name in ("v_max_rad_s", "a_max_rad_s2", "j_max_rad_s3", "stop_a_max_rad_s2",

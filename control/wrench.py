@@ -26,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 
+from pdlor.config import check_finite_fields
 from pdlor.control._fast import all_finite, cross3
 from pdlor.errors import ConfigError
 from pdlor.geometry import rotvec_to_matrix
@@ -58,6 +59,7 @@ class WrenchProcessorConfig:
     """Gravity in the base frame, m/s^2."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         if not (np.isfinite(self.payload_mass_kg) and self.payload_mass_kg >= 0.0):
             raise ConfigError(f"payload_mass_kg must be >= 0, got {self.payload_mass_kg}")
         if self.cutoff_hz is not None and not (np.isfinite(self.cutoff_hz) and self.cutoff_hz > 0):

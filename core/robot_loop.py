@@ -33,6 +33,7 @@ import numpy as np
 
 from pdlor import messages as m
 from pdlor.clock import Clock, SteppedClock, WallClock
+from pdlor.config import check_finite_fields
 from pdlor.control._fast import all_finite
 from pdlor.control.pipeline import ControlMode, ControlPipeline, PipelineConfig, PipelineOutput
 from pdlor.drivers.base import ArmState, DeviceSet, RobotMode, SafetyMode
@@ -260,6 +261,7 @@ class LoopConfig:
     """Simulation only: time the world runs before the F/T bias is taken (s)."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         if not (np.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 2000.0):
             raise ConfigError(f"rate_hz must be in [1, 2000], got {self.rate_hz}")
         if not self.safety_status_rate_hz > 0:

@@ -46,6 +46,7 @@ from typing import Literal
 
 import numpy as np
 
+from pdlor.config import check_finite_fields
 from pdlor.errors import ConfigError, LimitViolation
 from pdlor.kinematics import ToolGeometry
 from pdlor.sim_hardware.tool_geometry import (
@@ -142,6 +143,7 @@ class ContactCellConfig:
     """Commanded-orientation rate limit per physics step, rad/s."""
 
     def __post_init__(self) -> None:
+        check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
         if not (0 < self.time_step_s <= 0.002):
             raise ConfigError(f"time_step_s must be in (0, 2 ms], got {self.time_step_s}")
         if self.solver_iterations < 1:

@@ -139,3 +139,33 @@ def test_a_table_setting_must_be_a_table():
         from_mapping(AtiCanConfig, {"bus_options": "x"})
     assert from_mapping(AtiCanConfig, {"bus_options": {"receive_own_messages": True}}).bus_options == {
         "receive_own_messages": True}
+
+
+@pytest.mark.parametrize("cls_path", [
+    "pdlor.control.admittance:AdmittanceConfig", "pdlor.control.smoothing:SmootherConfig",
+    "pdlor.control.pd_force:PdForceConfig", "pdlor.control.wrench:WrenchProcessorConfig",
+    "pdlor.sim_hardware.contact_cell:ContactCellConfig", "pdlor.robot_loop:LoopConfig",
+    "pdlor.control.safety:SafetyConfig", "pdlor.sim_hardware.world:SimWorldConfig",
+])
+def test_no_number_of_a_config_may_be_nan_or_inf(cls_path):
+    """Every float field (and every float in a tuple field) of these configs, one at a time."""
+    import dataclasses
+    import importlib
+
+    mod, name = cls_path.split(":")
+    cls = getattr(importlib.import_module(mod), name)
+    base = cls()
+    n = 0
+    for f in dataclasses.fields(base):
+        v = getattr(base, f.name)
+        for bad in (NAN, INF):
+            if isinstance(v, float):
+                kw = {f.name: bad}
+            elif isinstance(v, tuple) and v and all(isinstance(x, float) for x in v):
+                kw = {f.name: (bad,) + v[1:]}
+            else:
+                continue
+            with pytest.raises(ConfigError):
+                cls(**kw)
+            n += 1
+    assert n >= 2
