@@ -283,6 +283,14 @@ class RobotClient:
         import zenoh
 
         self._alive = sample.kind != zenoh.SampleKind.DELETE
+        if not self._alive:  # wake every waiter: none of them can be answered any more
+            with self._state_cond:
+                self._state_cond.notify_all()
+            with self._ack_cond:
+                self._ack_cond.notify_all()
+
+    def _gone(self) -> NotConnectedError:
+        return NotConnectedError(f"daemon {self.robot_id!r} is gone (its liveliness token was withdrawn)")
 
     # ------------------------------------------------------------------ queries and state
     def _query_info(self, timeout_s: float) -> dict[str, Any]:
@@ -315,6 +323,8 @@ class RobotClient:
         deadline = time.monotonic() + _timeout(timeout_s)
         with self._state_cond:
             while self._state is None or (newer_than_tick is not None and self._state.tick <= newer_than_tick):
+                if not self._alive:
+                    raise self._gone()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise DeviceTimeoutError(f"no arm state from {self.robot_id!r} within {timeout_s:g} s"
@@ -338,12 +348,16 @@ class RobotClient:
                 st = self._state
                 if st is not None and st is not last:
                     break
+                if not self._alive:
+                    raise self._gone()
                 if time.monotonic() >= deadline:
                     raise self._no_state(timeout_s)
                 _yield_cpu()
         else:
             with self._state_cond:
                 while self._state is None or self._state is last:
+                    if not self._alive:
+                        raise self._gone()
                     left = deadline - time.monotonic()
                     if left <= 0:
                         raise self._no_state(timeout_s)
@@ -389,6 +403,8 @@ class RobotClient:
                 st = self._state
                 if st is not None and predicate(st):
                     return st
+                if not self._alive:
+                    raise self._gone()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise DeviceTimeoutError(f"condition not reached within {timeout_s:g} s (last state tick "
@@ -490,6 +506,8 @@ class RobotClient:
         key = (int(msg.TYPE), seq)
         with self._ack_cond:
             while key not in self._acks:
+                if not self._alive:
+                    raise self._gone()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise DeviceTimeoutError(f"no acknowledgement of {msg.TYPE.name.lower()} within {timeout_s:g} s")

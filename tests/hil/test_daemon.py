@@ -332,6 +332,24 @@ def test_signal_stops_the_daemon_cleanly(daemon_factory, sig) -> None:
     assert "Traceback" not in d.log()
 
 
+def test_waits_end_as_soon_as_a_killed_daemon_is_gone(daemon_factory) -> None:
+    """A daemon SIGKILLed while a client waits: the wait used to run out its whole timeout
+    (20 s here) although the liveliness token was already withdrawn."""
+    from pdlor.errors import NotConnectedError
+
+    d = daemon_factory("--hardware", "fake", "--clock", "realtime", robot_id="hil_kill")
+    with d.client() as c:
+        st = c.wait_state()
+        d.proc.send_signal(signal.SIGKILL)
+        t0 = time.monotonic()
+        with pytest.raises(NotConnectedError, match="gone"):
+            c.wait_state(timeout_s=20.0, newer_than_tick=st.tick + 10**9)
+        assert time.monotonic() - t0 < 10.0
+        with pytest.raises(NotConnectedError, match="gone"):
+            c.wait_until(lambda s: False, timeout_s=20.0)
+        d.proc.wait(5)
+
+
 def test_client_without_daemon_fails_fast_and_clearly(tcp_port) -> None:
     t0 = time.monotonic()
     with pytest.raises(NotConnectedError) as e:
