@@ -517,6 +517,7 @@ class ToolAssemblyEnv(gym.Env):
         self._steps = 0
         self._stats = _EpisodeStats()
         self._episode_open = False
+        self._closed = False
 
     # -------------------------------------------------------------- helpers
     def _pose6(self, T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
@@ -535,7 +536,16 @@ class ToolAssemblyEnv(gym.Env):
         return {"observation": obs, "achieved_goal": ag, "desired_goal": dg}
 
     # -------------------------------------------------------------- gym API
+    def _require_open(self, op: str) -> None:
+        if self._closed:
+            raise LifecycleError(f"{op}: the environment is closed")
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Gymnasium reset. The task takes no ``options``: a non-empty dict is refused (a key
+        meant for another environment would otherwise be ignored in silence)."""
+        self._require_open("reset")
+        if options:
+            raise ConfigError(f"reset: pdlor/ToolAssembly-v0 takes no options, got {options!r}")
         super().reset(seed=seed)
         self.backend.reset_episode(self.np_random)
         self._steps = 0
@@ -546,6 +556,7 @@ class ToolAssemblyEnv(gym.Env):
         return obs, {"tool_index": self.backend.tool_index, "is_success": False}
 
     def step(self, action):
+        self._require_open("step")
         if not self._episode_open:
             raise LifecycleError("step() needs reset() first" if self._steps == 0 else
                                  "the episode has ended (terminated or truncated): call reset()")
@@ -585,16 +596,22 @@ class ToolAssemblyEnv(gym.Env):
         optionally its orientation (rotation vector applied on the left of the start
         orientation, rad, at most 0.2). It stays in force until the next call or reset.
         Non-finite or out-of-range input raises LimitViolation and changes nothing."""
+        self._require_open("set_reference_offset")
         self.backend.set_reference_offset(offset_b_m, rotvec_b_rad)
 
     def robot_state(self) -> dict[str, np.ndarray]:
         """Scripted policies only: the robot's own flange pose, admittance reference and peg tip
         positions (no hole pose); see :meth:`InProcessBackend.robot_state` (the daemon backend
         gives the same from the daemon's joint state and its own reference path)."""
+        self._require_open("robot_state")
         return self.backend.robot_state()
 
     def close(self) -> None:
-        self.backend.close()
+        """Release the simulator (and a spawned daemon). Idempotent; afterwards every call
+        raises LifecycleError."""
+        if not self._closed:
+            self._closed = True
+            self.backend.close()
 
 
 class _EpisodeStats:

@@ -318,3 +318,17 @@ def test_task_settings_are_checked():
             ToolAssemblyConfig(**kw)
     with pytest.raises(ConfigError, match="overrides"):
         ToolAssemblyEnv(no_such_setting=1)
+
+
+def test_reset_options_and_a_closed_env_are_refused():
+    from pdlor.errors import ConfigError, LifecycleError
+
+    e = ToolAssemblyEnv(one_peg=True)
+    e.reset(seed=0, options={})  # empty is fine (wrappers pass it)
+    with pytest.raises(ConfigError, match="no options"):
+        e.reset(seed=0, options={"hole_pose": [0, 0, 0]})  # was ignored in silence
+    e.close()
+    e.close()  # idempotent
+    for call in (lambda: e.reset(seed=0), lambda: e.step(np.zeros(6, np.float32)), e.unwrapped.robot_state):
+        with pytest.raises(LifecycleError, match="closed"):  # a raw pybullet.error before
+            call()
