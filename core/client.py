@@ -496,7 +496,7 @@ class RobotClient:
             raise LimitViolation(f"{msg.TYPE.name} is not a command")
         try:  # the daemon's own checks, here: a payload it would drop unanswered is refused now
             payload = msg.encode()
-            m.decode(payload, msg.TYPE)
+            m.decode(payload)  # (its type is the one just encoded)
         except (ProtocolError, struct.error, TypeError, ValueError, AttributeError, OverflowError) as e:
             raise LimitViolation(f"{msg.TYPE.name.lower()} not sent: {e}") from None
         pub.put(payload)

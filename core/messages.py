@@ -354,6 +354,8 @@ def _finite(name: str, a: np.ndarray) -> np.ndarray:
 
 
 def _vec(name: str, v: Any, n: int) -> np.ndarray:
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (n,):
+        return v  # the decoder's own array, and the common case from callers
     a = np.asarray(v, dtype=np.float64).reshape(-1)
     if a.shape != (n,):
         raise ProtocolError(f"{name}: expected {n} values, got {a.size}")
@@ -621,7 +623,10 @@ def _vector_command(name: str, mtype: MsgType, n: int, doc: str):
         @classmethod
         def _from_body(cls, body: memoryview, h: Header):
             _exact(body, s.size, name)
-            return cls(_finite(name, np.array(s.unpack(body))), h.stamp_s, h.seq, h.flags)
+            vals = s.unpack(body)
+            if not all(map(math.isfinite, vals)):  # scalar check: a 500 Hz stream decodes this
+                raise ProtocolError(f"{name} contains NaN or inf")
+            return cls(np.array(vals), h.stamp_s, h.seq, h.flags)
 
     _Cmd.__name__ = _Cmd.__qualname__ = name
     _Cmd.__doc__ = doc
