@@ -313,7 +313,7 @@ def test_connections_beyond_the_cap_are_closed_and_counted() -> None:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="needs /proc/self/fd and RLIMIT_NOFILE")
 def test_the_listener_survives_running_out_of_file_descriptors() -> None:
-    """A subprocess lowers its own descriptor limit until accept() fails with EMFILE; once
+    """A subprocess takes every free descriptor, so accept() fails with EMFILE; once
     descriptors are free again, the server must accept and serve (it used to end its accept
     thread on the first failure, leaving a port that takes connections and never answers)."""
     import pathlib
@@ -326,21 +326,23 @@ def test_the_listener_survives_running_out_of_file_descriptors() -> None:
         srv = _Hello("127.0.0.1", 0)
         srv.start()
         soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-        resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 4, hard))
-        clients = []
-        for _ in range(8):
-            try:
-                clients.append(socket.create_connection(("127.0.0.1", srv.port), timeout=2.0))
-            except OSError:
-                break
+        resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 64, hard))
+        client = socket.socket()  # made now: connecting later takes no descriptor
+        client.settimeout(5.0)
+        filler = []
+        try:
+            while True:  # take every descriptor left
+                filler.append(os.open(os.devnull, os.O_RDONLY))
+        except OSError:
+            pass
+        client.connect(("127.0.0.1", srv.port))  # the server cannot accept it: EMFILE
         time.sleep(0.3)
         assert srv.accept_errors > 0, "accept never failed: the limit did not bite"
-        for c in clients:
-            c.close()
+        for fd in filler:
+            os.close(fd)
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
-        with socket.create_connection(("127.0.0.1", srv.port), timeout=5.0) as s:
-            s.settimeout(5.0)
-            assert s.recv(16) == b"hello\\n"
+        assert client.recv(16) == b"hello\\n"  # taken from the backlog once descriptors are free
+        client.close()
         srv.stop()
         print("served after", srv.accept_errors, "failed accepts")
     """)
