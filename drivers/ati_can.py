@@ -318,13 +318,20 @@ class AtiCanForceTorque(ForceTorqueSensor):
                 return
             op = self._classify(msg)
             if op is not None:
-                self.frames_unexpected += 1  # e.g. a late answer to a poll that timed out
-                self._drop("unexpected", msg, "no request waits for it (late answer?)")
-                if op == Opcode.READ_SG_2 and self._unanswered_polls > 0:
-                    self._unanswered_polls -= 1
-                    self.late_answers += 1
+                self._unawaited(op, msg)
             if time.perf_counter() > deadline:
                 return
+
+    def _unawaited(self, op: int, msg: Any) -> None:
+        """A frame on this sensor's ids that no request waits for: counted, logged, and the end
+        of a late Read SG answer settles one timed-out poll."""
+        self.frames_unexpected += 1
+        if op == Opcode.READ_SG_2 and self._unanswered_polls > 0:
+            self._unanswered_polls -= 1
+            self.late_answers += 1
+            self._drop("late answer", msg, "answer to a poll that had timed out, discarded")
+        else:
+            self._drop("unexpected", msg, "no request waits for it")
 
     def _await_late_answers(self, step: str) -> None:
         """Polls timed out earlier: wait up to ``read_timeout_s`` for their late answers and
@@ -339,13 +346,8 @@ class AtiCanForceTorque(ForceTorqueSensor):
                 self._unanswered_polls = 0
                 return
             op = self._classify(msg)
-            if op is None:
-                continue
-            self.frames_unexpected += 1
-            if op == Opcode.READ_SG_2:
-                self._unanswered_polls -= 1
-                self.late_answers += 1
-                self._drop("late answer", msg, "answer to a poll that had timed out, discarded")
+            if op is not None:
+                self._unawaited(op, msg)
 
     def _classify(self, msg: Any) -> int | None:
         """The opcode of a frame that belongs to this sensor and has a valid answer length;

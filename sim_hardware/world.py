@@ -235,8 +235,6 @@ class SimWorldConfig:
             raise ConfigError("q_home_rad and joint_force_limit_nm need 6 values")
         if not 1 <= len(self.tools) <= 5:
             raise ConfigError(f"tools: 1 to 5 tool flanges, got {len(self.tools)}")
-        if self.camera_width_px < 16 or self.camera_height_px < 16:
-            raise ConfigError("camera image must be at least 16x16")
         if not 0.0 <= self.depth_hole_fraction <= 1.0:
             raise ConfigError("depth_hole_fraction must be in [0, 1]")
         if self.hole_depth_m >= self.tool_flange_thickness_m:

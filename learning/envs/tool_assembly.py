@@ -145,8 +145,6 @@ class ToolAssemblyConfig:
         n = self.policy_dt_s / self.control_dt_s
         if abs(n - round(n)) > 1e-9 or n < 1:
             raise ConfigError("policy_dt_s must be a whole multiple of control_dt_s")
-        if self.max_episode_steps < 1 or self.n_tools < 1:
-            raise ConfigError("max_episode_steps and n_tools must be >= 1")
 
 
 class SparseGoalReward:
