@@ -47,6 +47,11 @@ camera_rate_hz = 5.0
 # default (0.05 s).
 ft_max_stale_s = 0.5
 
+[hardware.arm]
+# Same reason: the UR watchdog's 100 ms default would stop the control script on such a stall
+# (and did, once in a full run); on a real cell keep the default (10 Hz).
+watchdog_min_frequency_hz = 2.0
+
 [hardware.hil]
 sim_id = "{SIM_ID}"
 connect_timeout_s = 20.0
