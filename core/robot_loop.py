@@ -498,7 +498,12 @@ class ControlLoop:
         if t == m.MsgType.EMERGENCY_STOP:
             reason = "emergency stop" + (f": {msg.reason}" if msg.reason else "")  # type: ignore[attr-defined]
             self._estop = True
+            newly = not p.safety.latched
             p.safety.emergency_stop(reason)
+            if newly:  # the stop is counted and announced here, once: the tick sees it latched
+                self._trips += 1
+                self.counters.protective_stops += 1
+                self._was_latched = True
             self._arm_protective_stop(reason)
             self._publish_event(m.SafetyRule.EMERGENCY_STOP, reason, now_s)
             return ""

@@ -101,6 +101,25 @@ def test_emergency_stop_latches_refuses_motion_and_resets() -> None:
     loop.shutdown()
 
 
+def test_one_emergency_stop_is_one_safety_event_and_one_trip() -> None:
+    loop, sink = make_loop()
+    run(loop, 2)
+    n0 = len(sink.safeties)
+    loop.submit("cmd/emergency_stop", m.EmergencyStop("button"))
+    run(loop, 5)
+    events = [e for e in sink.safeties[n0:] if e.event]
+    assert [(e.rule, e.reason, e.trips) for e in events] == [
+        (m.SafetyRule.EMERGENCY_STOP, "emergency stop: button", 1)]
+    assert loop.counters.protective_stops == 1
+    # A second e-stop while latched is announced too, and is not a second trip.
+    loop.submit("cmd/emergency_stop", m.EmergencyStop("again"))
+    run(loop, 2)
+    events = [e for e in sink.safeties[n0:] if e.event]
+    assert [(e.reason, e.trips) for e in events[1:]] == [("emergency stop: again", 1)]
+    assert loop.counters.protective_stops == 1
+    loop.shutdown()
+
+
 def test_force_limit_trips_and_reset_is_refused_while_the_force_persists() -> None:
     loop, sink = make_loop(force_limit_n=20.0, recovery_enabled=False)  # the plain latch
     run(loop, 2)
