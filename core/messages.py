@@ -35,7 +35,7 @@ import json
 import math
 import re
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -417,6 +417,25 @@ class Message:
         body = self._body()
         return encode_header(self.TYPE, len(body), self.seq, self.stamp_s, self.flags) + body
 
+    def __eq__(self, other: object) -> bool:
+        """``==`` of messages with array fields (their dataclasses say ``eq=False`` and use this;
+        the others keep the generated ``==`` and ``hash``): the same
+        class and every field equal, arrays by shape, dtype kind and values (NaN is unequal to
+        itself, as for floats). The generated ``==`` compared field tuples, and numpy's
+        element-wise ``==`` inside raised ValueError. Such messages stay unhashable (mutable
+        arrays: defining ``__eq__`` here sets ``__hash__`` to None)."""
+        if other.__class__ is not self.__class__:
+            return NotImplemented  # type: ignore[return-value]
+        for f in fields(self):  # type: ignore[arg-type]
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.shape == b.shape
+                        and a.dtype.kind == b.dtype.kind and bool(np.all(a == b))):
+                    return False
+            elif a != b:
+                return False
+        return True
+
 
 def _exact(body: memoryview, size: int, what: str) -> None:
     if len(body) != size:
@@ -428,7 +447,7 @@ def _exact(body: memoryview, size: int, what: str) -> None:
 _ARM_STATE = struct.Struct("<19dQbbBB")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ArmStateMsg(Message):
     """``state/arm``. Body ``<19d Q b b B B`` (164 B): q_rad[6], dq_rad_s[6], tcp_pose_b[7] =
     ``T_base_tool0`` as [x y z qx qy qz qw] (m, unit quaternion), tick (u64, control ticks
@@ -475,7 +494,7 @@ class ArmStateMsg(Message):
 _WRENCH = struct.Struct("<12dBB")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class WrenchMsg(Message):
     """``state/wrench``. Body ``<12d B B`` (98 B): wrench_ft[6] = [fx fy fz tx ty tz] (N, N*m)
     in the sensor frame with bias removed; wrench_ctrl[6] the compensated (gravity/bias)
@@ -504,7 +523,7 @@ class WrenchMsg(Message):
 _IMAGE = struct.Struct("<BBBB3III")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ImageMsg(Message):
     """``camera/color`` and ``camera/depth``. Body ``<B B B B 3I I I`` (24 B) then the pixels:
     kind (u8, :class:`ImageKind`), dtype (u8: 1 uint8, 2 uint16, 3 float32, little-endian),
@@ -570,7 +589,7 @@ def _check_image_layout(kind: int, dtype: np.dtype, shape: tuple[int, ...]) -> N
 _INTR = struct.Struct("<II9dB")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CameraIntrinsicsMsg(Message):
     """``camera/intrinsics``. Body ``<I I 9d B`` (81 B): width, height (px), fx, fy, cx, cy
     (px), Brown-Conrady k1 k2 p1 p2 k3, frame code. Depth is aligned to colour, so one set."""
@@ -606,7 +625,7 @@ class CameraIntrinsicsMsg(Message):
 def _vector_command(name: str, mtype: MsgType, n: int, doc: str):
     s = struct.Struct(f"<{n}d")
 
-    @dataclass(frozen=True)
+    @dataclass(frozen=True, eq=False)
     class _Cmd(Message):
         TYPE = mtype
         values: np.ndarray
@@ -657,7 +676,7 @@ _STOP = struct.Struct("<d")
 _SELECT = struct.Struct("<B")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MoveJoint(Message):
     """``cmd/move_joint``. Body ``<6d d d`` (64 B): q_rad[6], speed_rad_s (> 0), accel_rad_s2 (> 0).
     A time-optimal, jerk-limited move to q in position mode; progress shows in the arm state."""
@@ -685,7 +704,7 @@ class MoveJoint(Message):
         return cls(a[:6], float(a[6]), float(a[7]), h.stamp_s, h.seq, h.flags)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MovePose(Message):
     """``cmd/move_pose``. Body ``<7d d d`` (72 B): ``T_base_tool0`` target [x y z qx qy qz qw],
     speed_m_s (> 0), accel_m_s2 (> 0). Solved by IK from the current joints; unreachable:
@@ -960,7 +979,7 @@ class StepReply(Message):
 _RESET = struct.Struct("<B6d7d")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ResetRequest(Message):
     """``reset`` query payload (simulated hardware only): put the world back to its initial
     state (tools on the rack, arm at rest, stops cleared when their cause is gone) with the arm

@@ -56,6 +56,31 @@ def test_round_trip_is_byte_exact(msg: m.Message) -> None:
     assert back.stamp_s == msg.stamp_s and back.seq == msg.seq
 
 
+@pytest.mark.parametrize("msg", _examples(), ids=lambda x: type(x).__name__)
+def test_a_decoded_message_equals_the_sent_one_and_a_changed_one_does_not(msg: m.Message) -> None:
+    import dataclasses
+
+    back = m.decode(msg.encode())
+    assert back == msg and not (back != msg)  # arrays inside used to raise ValueError here
+    changed = dataclasses.replace(msg, seq=msg.seq + 1)
+    assert changed != msg and not (changed == msg)
+    assert msg != "not a message"
+
+
+def test_messages_with_arrays_compare_arrays_by_value_and_shape() -> None:
+    a = m.MoveJoint(np.zeros(6))
+    assert a == m.MoveJoint(np.zeros(6)) and a != m.MoveJoint(np.full(6, 1e-9))
+    assert m.ServoJoint(np.zeros(6)) != m.Stiffness(np.zeros(6))  # same fields, other command
+    color = np.zeros((4, 5, 3), dtype=np.uint8)
+    img = m.ImageMsg(m.ImageKind.COLOR, color, 1)
+    assert img != m.ImageMsg(m.ImageKind.COLOR, color.reshape(5, 4, 3), 1)
+    nan = m.Stiffness(np.array([np.nan, 0, 0, 0, 0, 0]))  # built locally: the wire refuses NaN
+    assert nan != nan  # as float NaN
+    with pytest.raises(TypeError):
+        hash(a)  # mutable arrays: unhashable, as before
+    assert hash(m.Stop(1.0)) == hash(m.Stop(1.0))  # messages without arrays stay hashable
+
+
 def test_arm_state_fields_survive() -> None:
     arm = _examples()[0]
     back = m.decode(arm.encode())
