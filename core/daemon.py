@@ -1140,9 +1140,15 @@ class Daemon:
         cadence = cam is not None and self.cfg.lockstep_camera == "cadence"
         every = self.cfg.lockstep_publish == "tick"
         last = req.n_ticks - 1
+        stopping = self._stop.is_set
         with self._world_lock:
             t0 = time.monotonic()
             for i in range(req.n_ticks):
+                if stopping():  # SIGTERM / Ctrl-C in a long step (1e6 ticks: minutes)
+                    self._served_ticks = (i, time.monotonic() - t0)
+                    log.info("step of %d ticks cut short after %d: shutting down", req.n_ticks, i)
+                    return m.ErrorReply(m.ErrorCode.INTERNAL,
+                                        f"daemon shutting down: stepped {i} of {req.n_ticks} ticks").encode()
                 loop.tick(feed_watchdog=True, publish=every or i == last)
                 if cadence and hw.clock.now_s() >= self._next_render_sim_t:
                     self._next_render_sim_t = hw.clock.now_s() + 1.0 / self.cfg.camera_rate_hz

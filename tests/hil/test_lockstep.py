@@ -361,3 +361,35 @@ def test_a_reset_after_a_contact_stop_holds_the_arm_where_it_stopped(daemon_fact
         assert r.arm.safety_mode == 1 and not r.safety.latched
         assert max(forces) < f_stop + 10.0  # not pressed back into the face
         np.testing.assert_allclose(r.arm.tcp_pose_b[:3], pose_stop[:3], atol=1e-4)
+
+
+def test_sigterm_during_a_long_step_stops_the_daemon_at_once(daemon_factory) -> None:
+    """A step of a million ticks takes minutes; SIGTERM cuts it short (it used to run to its
+    end, deaf to the signal), and a client still waiting hears why."""
+    import signal
+    import threading
+
+    from pdlor.errors import PdlorError
+
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_long")
+    errors: list[BaseException] = []
+    with d.client() as c:
+        c.step(1)
+
+        def long_step() -> None:
+            try:
+                c.step(m.MAX_STEP_TICKS, timeout_s=60.0)
+            except PdlorError as e:
+                errors.append(e)
+
+        t = threading.Thread(target=long_step, daemon=True)
+        t.start()
+        time.sleep(1.0)  # well inside the step (>= 60 s of wall time on any machine)
+        t0 = time.monotonic()
+        rc = d.stop(signal.SIGTERM, timeout_s=20.0)
+        took = time.monotonic() - t0
+        t.join(10.0)
+    assert rc == 0, d.log()[-2000:]
+    assert took < 15.0, f"exit took {took:.1f} s"
+    assert errors and "daemon shutting down: stepped" in str(errors[0]), errors
+    assert "cut short" in d.log()
