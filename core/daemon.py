@@ -708,12 +708,16 @@ class Daemon:
             return
         try:
             msg = m.decode(sample.payload.to_bytes(), expect)
-        except ProtocolError as e:
-            log.info("malformed payload on %s: %s", key, e)
-            loop.count_malformed(suffix, str(e))
-            return
         except Exception as e:  # noqa: BLE001 - whatever the bytes are, the daemon stays up
-            loop.count_malformed(suffix, f"undecodable: {type(e).__name__}: {e}")
+            why = str(e) if isinstance(e, ProtocolError) else f"undecodable: {type(e).__name__}: {e}"
+            log.info("malformed payload on %s: %s", key, why)
+            loop.count_malformed(suffix, why)
+            if expect is m.MsgType.EMERGENCY_STOP:
+                # Whatever arrives on the e-stop key stops: a garbled stop is still a stop
+                # (a reason over 512 B, bad UTF-8, a wrong header, from a non-pdlor client).
+                msg = m.EmergencyStop(f"malformed emergency stop payload ({why})", stamp_s=time.monotonic())
+                if not loop.submit(suffix, msg):
+                    log.warning("command queue full; dropped %s", expect.name)
             return
         now = time.monotonic()
         sink = self._sink

@@ -368,9 +368,10 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ commands
     def submit(self, key: str, msg: m.Message) -> bool:
-        """Queue a decoded command (any thread). False (and counted) if the queue is full."""
+        """Queue a decoded command (any thread). False (and counted) if the queue is full; an
+        emergency stop is always queued."""
         with self._qlock:
-            if len(self._queue) >= self.cfg.command_queue_size:
+            if len(self._queue) >= self.cfg.command_queue_size and msg.TYPE != m.MsgType.EMERGENCY_STOP:
                 self.counters.queue_overflows += 1
                 return False
             self._queue.append((key, msg))

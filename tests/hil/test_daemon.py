@@ -176,6 +176,8 @@ def test_malformed_payloads_on_every_command_key_are_counted_and_survived(rt_dae
         st0 = c.wait_state()
         sent: dict[str, int] = {}
         for suffix, t in m.COMMAND_KEY_TYPES.items():
+            if t == m.MsgType.EMERGENCY_STOP:
+                continue  # a garbled e-stop still stops: the next test
             bad = _bad_payloads(t)
             for payload in bad.values():
                 raw.put(f"{k.prefix}/{suffix}", payload, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -192,6 +194,40 @@ def test_malformed_payloads_on_every_command_key_are_counted_and_survived(rt_dae
         assert got == n, f"{suffix}: {got} of {n} malformed payloads counted"
     assert after["malformed"] - before["malformed"] == sum(sent.values())
     assert after["last_malformed_reason"]
+
+
+def test_a_malformed_emergency_stop_still_stops_and_is_counted(rt_daemon) -> None:
+    """Whatever arrives on cmd/emergency_stop latches the emergency stop: a reason over 512 B
+    or not UTF-8 (from a client that is not pdlor's), a broken header, another type. Each is
+    also counted as malformed, with the decoder's reason in the stop's."""
+    import zenoh
+
+    from pdlor.transport import open_session
+
+    k = m.keys(rt_daemon.robot_id)
+    key = f"{k.prefix}/cmd/emergency_stop"
+    bad = _bad_payloads(m.MsgType.EMERGENCY_STOP)
+    bad["reason over 512 B"] = m.encode_header(m.MsgType.EMERGENCY_STOP, 600) + b"r" * 600
+    raw = open_session(connect=[rt_daemon.endpoint])
+    try:
+        with rt_daemon.client() as c:
+            for what, payload in bad.items():
+                c.wait_until(lambda s: not s.emergency_stop, 3.0)
+                before = c.info()["counters"]["malformed_by_key"].get("cmd/emergency_stop", 0)
+                n_events = len(c.safety_events())
+                raw.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                st = c.wait_until(lambda s: s.emergency_stop, 3.0)
+                assert st.emergency_stop and st.protective_stop, what
+                after = c.info()["counters"]["malformed_by_key"].get("cmd/emergency_stop", 0)
+                assert after == before + 1, what
+                deadline = time.monotonic() + 3.0
+                while len(c.safety_events()) <= n_events and time.monotonic() < deadline:
+                    time.sleep(0.01)
+                new = [e.reason for e in c.safety_events()[n_events:]]
+                assert any("emergency stop: malformed emergency stop payload" in r for r in new), (what, new)
+                c.reset_protective_stop(wait=True)
+    finally:
+        raw.close()
 
 
 def test_the_client_refuses_commands_the_daemon_would_drop_unanswered(rt_daemon) -> None:

@@ -120,6 +120,20 @@ def test_one_emergency_stop_is_one_safety_event_and_one_trip() -> None:
     loop.shutdown()
 
 
+def test_an_emergency_stop_is_queued_even_when_the_command_queue_is_full() -> None:
+    loop, sink = make_loop()
+    run(loop, 2)
+    q = sink.states[-1].q_rad
+    while loop.submit("cmd/servo_joint", m.ServoJoint(q)):
+        pass
+    assert loop.counters.queue_overflows == 1
+    assert loop.submit("cmd/emergency_stop", m.EmergencyStop("flood"))
+    assert loop.counters.queue_overflows == 1
+    run(loop, 3)
+    assert sink.states[-1].emergency_stop
+    loop.shutdown()
+
+
 def test_force_limit_trips_and_reset_is_refused_while_the_force_persists() -> None:
     loop, sink = make_loop(force_limit_n=20.0, recovery_enabled=False)  # the plain latch
     run(loop, 2)
