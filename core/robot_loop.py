@@ -66,6 +66,12 @@ def rule_of(reason: str | None) -> m.SafetyRule:
     if not reason:
         return m.SafetyRule.NONE
     r = reason.lower()
+    # The loop's own prefixes first: a driver's text inside ("servo_joint: link lost") must
+    # not make a device fault a joint limit.
+    if r.startswith("device fault"):
+        return m.SafetyRule.DEVICE_FAULT
+    if r.startswith("emergency stop"):
+        return m.SafetyRule.EMERGENCY_STOP
     for word, rule in (
         ("emergency", m.SafetyRule.EMERGENCY_STOP),
         ("watchdog", m.SafetyRule.WATCHDOG),
@@ -556,8 +562,10 @@ class ControlLoop:
                       reason: str | None = None) -> m.SafetyStatusMsg:
         sup = self.pipe.safety
         r = reason if reason is not None else (self._device_fault or sup.reason or "")
+        if rule is None:
+            rule = m.SafetyRule.DEVICE_FAULT if reason is None and self._device_fault else rule_of(r)
         return m.SafetyStatusMsg(
-            rule if rule is not None else rule_of(r), self._status_bits(),
+            rule, self._status_bits(),
             self._wire_safety_mode(self._last_state), sup.latched, self._trips, r, now_s, 0, 0, event)
 
     def _publish_event(self, rule: m.SafetyRule, reason: str, now_s: float) -> None:
@@ -573,7 +581,12 @@ class ControlLoop:
         if not self._device_fault:
             self._device_fault = f"{what}: {e}"
             self.counters.device_faults += 1
+            newly = not self.pipe.safety.latched
             self.pipe.safety.emergency_stop(f"device fault: {what}: {e}")
+            if newly:  # counted and announced here, once (as an emergency stop)
+                self._trips += 1
+                self.counters.protective_stops += 1
+                self._was_latched = True
             try:
                 self._arm.stop(4.0)
             except Exception as e2:  # noqa: BLE001 - the arm may be the device that failed

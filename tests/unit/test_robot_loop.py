@@ -222,6 +222,29 @@ def test_device_disconnect_stops_safely_and_is_reported() -> None:
     loop.shutdown()
 
 
+def test_a_device_fault_is_one_event_one_trip_and_its_status_says_device_fault() -> None:
+    """The fault used to be announced twice (the tick saw the latch as new), the first with
+    trips 0; a driver text naming servo_joint made the second and every status JOINT_LIMIT."""
+    from pdlor.errors import NotConnectedError
+
+    loop, sink = make_loop()
+    run(loop, 2)
+    n0 = len(sink.safeties)
+
+    def lost(q: np.ndarray) -> None:
+        raise NotConnectedError("ur10_rtde: servo_joint: RTDE control connection lost")
+
+    loop.hw.devices.arm.servo_joint = lost  # type: ignore[method-assign]
+    loop.submit("cmd/servo_joint", m.ServoJoint(sink.states[-1].q_rad))
+    run(loop, 60)
+    events = [e for e in sink.safeties[n0:] if e.event]
+    assert [(e.rule, e.trips) for e in events] == [(m.SafetyRule.DEVICE_FAULT, 1)], events
+    periodic = [e for e in sink.safeties[n0:] if not e.event]
+    assert periodic and {e.rule for e in periodic} == {m.SafetyRule.DEVICE_FAULT}
+    assert loop.counters.protective_stops == 1 and loop.counters.device_faults == 1
+    loop.shutdown()
+
+
 def test_ft_disconnect_is_a_fault_too() -> None:
     loop, sink = make_loop()
     run(loop, 1)
@@ -276,6 +299,8 @@ def test_controller_selection_and_cartesian_commands() -> None:
     ("joint 1 speed 3.0 rad/s over the limit 2.094", m.SafetyRule.SPEED_LIMIT),
     ("watchdog expired", m.SafetyRule.WATCHDOG),
     ("emergency stop: operator", m.SafetyRule.EMERGENCY_STOP),
+    ("emergency stop: force too high", m.SafetyRule.EMERGENCY_STOP),
+    ("device fault: arm: ur10_rtde: servo_joint: RTDE control connection lost", m.SafetyRule.DEVICE_FAULT),
     (None, m.SafetyRule.NONE),
 ])
 def test_rule_of(reason: str | None, rule: m.SafetyRule) -> None:
