@@ -605,6 +605,21 @@ class ControlPipeline:
         return PipelineOutput(q, dq, self._mode, verdict, T, ik_ok, status,
                               self.controller.stiffness, w)
 
+    def _restart_from_hold(self, arm_state: object, q_meas: np.ndarray) -> None:
+        """Released from a protective stop (into NORMAL or RECOVERY, or into the watchdog's
+        braking): restart ruckig, at rest, from what the arm's drives hold now (UR target_q;
+        the measured q without it), not from our braked command. An arm with its own
+        protective stop (a UR) halted by itself and never ran our braking, which ends
+        elsewhere: sending it would make the arm jump there, and when a contact stopped the arm
+        it lies inside the obstacle (as would the measured, load-sagged q: it would press
+        harder). After a watchdog stop the arm ran our braking, so ruckig goes on from it. A
+        joint target given since the reset is kept."""
+        q_hold = getattr(arm_state, "target_q_rad", None)
+        q_hold = None if q_hold is None else np.asarray(q_hold, dtype=np.float64)
+        if q_hold is None or q_hold.shape != (6,) or not all_finite(q_hold):
+            q_hold = q_meas
+        self.smoother.reset(q_hold, np.zeros(6))
+
     def tick(self, arm_state: object, wrench_ft: object, now_s: float) -> PipelineOutput:
         """One control period. ``arm_state``: an ArmState (q_rad, dq_rad_s, safety_mode);
         ``wrench_ft``: the raw sensor Wrench (or a (6,) array) in the ft_sensor frame."""
@@ -634,28 +649,25 @@ class ControlPipeline:
         # 2. safety
         verdict = self.safety.check(arm_state, w_check, now_s)
         if verdict.decelerate:
-            if verdict.protective_stop and not self._stopping:
-                self._q_joint_target = None  # never resume an old target after a stop
+            if verdict.protective_stop:
+                # Never resume an old target after a stop: cleared on every stopped tick (a stop
+                # that latches while the watchdog already brakes too), and the goal goes with it.
+                self._q_joint_target = None
+                self._keep_goal = False
+            elif not self._stopping:
+                self._keep_goal = True  # a watchdog stop from motion: our braking, goal kept
+            elif not self._keep_goal and state_ok:
+                # Released from a protective stop while the watchdog still brakes (nothing fed
+                # it during the stop): restart at rest from what the arm holds, so the braking
+                # below holds it there instead of sending it to where our own braking ended.
+                self._restart_from_hold(arm_state, q_meas)
             self._path = None  # a line cannot be resumed from where the braking ends
             self._stopping = True
-            self._keep_goal = not verdict.protective_stop
             q, dq = self.smoother.stop_update()
             return self._out(q, dq, verdict, None, True, f"stopping: {verdict.reason}", w_ctrl)
         if self._stopping:
             if (verdict.recovery or not self._keep_goal) and state_ok:
-                # Released from a protective stop (into NORMAL or RECOVERY): restart ruckig, at
-                # rest, from what the arm's drives hold now (UR target_q; the measured q without
-                # it), not from our braked command. An arm with its own protective stop (a UR)
-                # halted by itself and never ran our braking, which ends elsewhere: sending it
-                # would make the arm jump there, and when a contact stopped the arm it lies inside
-                # the obstacle (as would the measured, load-sagged q: it would press harder). After
-                # a watchdog stop the arm ran our braking, so ruckig goes on from it. A joint
-                # target given since the reset is kept.
-                q_hold = getattr(arm_state, "target_q_rad", None)
-                q_hold = None if q_hold is None else np.asarray(q_hold, dtype=np.float64)
-                if q_hold is None or q_hold.shape != (6,) or not all_finite(q_hold):
-                    q_hold = q_meas
-                self.smoother.reset(q_hold, np.zeros(6))
+                self._restart_from_hold(arm_state, q_meas)
             self._rereference_from_command(keep_goal=self._keep_goal)
             self._stopping = False
         # RECOVERY runs at reduced joint speed; NORMAL at the configured limits

@@ -303,11 +303,16 @@ def test_example_config_loads_and_typos_are_rejected(ur10, tmp_path) -> None:
         load_toml(PipelineConfig, bad, "control")
 
 
-def test_reset_after_a_protective_stop_restarts_from_where_the_arm_holds_not_from_our_braking(ur10) -> None:
+@pytest.mark.parametrize("streaming", [False, True], ids=["one_target", "servo_stream"])
+def test_reset_after_a_protective_stop_restarts_from_where_the_arm_holds_not_from_our_braking(
+        ur10, streaming: bool) -> None:
     """An arm with its own protective stop (a UR) halts by itself: the pipeline's braking
     command is not executed and ends elsewhere. A reset whose cause is gone (NORMAL) must
     restart from what the arm's drives hold (``target_q``), or the first command after it
-    jumps there: into the obstacle after a contact stop, a lurch in free space."""
+    jumps there: into the obstacle after a contact stop, a lurch in free space. With a servo
+    stream the watchdog was armed and has expired during the stop: the ticks after the reset
+    brake for the watchdog, and must hold the arm where it is too (they used to send it to
+    where our braking ended)."""
     pipe = ControlPipeline(PipelineConfig(), ur10)
     q = Q0.copy()
     t = 0.0
@@ -318,6 +323,8 @@ def test_reset_after_a_protective_stop_restarts_from_where_the_arm_holds_not_fro
     dq = np.zeros(6)
     for _ in range(150):  # under way at speed, the arm following the command
         t += DT
+        if streaming:
+            pipe.set_joint_target(goal, now_s=t)  # feeds (and arms) the watchdog
         out = pipe.tick(ArmState(t, q, dq, Pose.identity()), free, t)
         q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
     assert np.max(np.abs(dq)) > 1.0
@@ -341,8 +348,49 @@ def test_reset_after_a_protective_stop_restarts_from_where_the_arm_holds_not_fro
     for _ in range(5):
         t += DT
         out = pipe.tick(st, free, t)
-        assert out.status == "ok"
+        assert out.status == ("stopping: watchdog expired" if streaming else "ok")
         assert np.allclose(out.q_cmd_rad, q_arm, atol=1e-9) and np.allclose(out.dq_cmd_rad_s, 0.0)
+    if streaming:  # the client streams again: from the hold, no jump
+        pipe.set_joint_target(q_arm, now_s=t)
+        t += DT
+        out = pipe.tick(st, free, t)
+        assert out.status == "ok" and np.allclose(out.q_cmd_rad, q_arm, atol=1e-9)
+
+
+def test_a_stop_while_the_watchdog_brakes_drops_the_old_target_too(ur10) -> None:
+    """A servo target far away, the client falls silent (the watchdog brakes), then a
+    protective stop latches and is reset. Heartbeats that feed the watchdog but command no
+    motion must not resume the old target (it was kept: the stop came while already braking)."""
+    pipe = ControlPipeline(PipelineConfig(), ur10)
+    q, dq, t = Q0.copy(), np.zeros(6), 0.0
+
+    def tick(mode: SafetyMode = SafetyMode.NORMAL):  # noqa: ANN202
+        nonlocal q, dq, t
+        t += DT
+        out = pipe.tick(ArmState(t, q, dq, Pose.identity(), safety_mode=mode, target_q_rad=q.copy()),
+                        np.zeros(6), t)
+        if mode == SafetyMode.NORMAL:
+            q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
+        else:
+            dq = np.zeros(6)  # the arm holds by itself
+        return out
+
+    tick()
+    pipe.set_joint_target(Q0 + np.r_[1.0, 0, 0, 0, 0, 0], now_s=t)
+    for _ in range(100):
+        out = tick()
+    assert out.status == "stopping: watchdog expired"
+    pipe.safety.emergency_stop("operator")
+    for _ in range(20):
+        tick(SafetyMode.PROTECTIVE_STOP)
+    tick()
+    assert pipe.reset_safety() is True
+    q_reset = q.copy()
+    for _ in range(500):
+        pipe.set_stiffness_action(np.full(6, 0.5), now_s=t)  # a heartbeat, no motion
+        out = tick()
+    assert out.status == "ok"
+    assert np.max(np.abs(q - q_reset)) < 1e-6, f"the arm moved {q - q_reset} after the reset"
 
 
 def test_restore_initial_parameters_undoes_what_an_episode_set_and_keeps_the_mode(pipe, ur10, track) -> None:
