@@ -372,6 +372,7 @@ class ControlPipeline:
         self._mode = mode
         self._q_joint_target = None
         self._path = None
+        self.smoother.set_goal_limits(None, None)  # a move's caps end with it (the hold is planned at the limits)
         if self._initialized:
             self._rereference_from_command(keep_goal=False)
 
@@ -653,6 +654,7 @@ class ControlPipeline:
                 # Never resume an old target after a stop: cleared on every stopped tick (a stop
                 # that latches while the watchdog already brakes too), and the goal goes with it.
                 self._q_joint_target = None
+                self.smoother.set_goal_limits(None, None)
                 self._keep_goal = False
             elif not self._stopping:
                 self._keep_goal = True  # a watchdog stop from motion: our braking, goal kept

@@ -408,3 +408,44 @@ def test_restore_initial_parameters_undoes_what_an_episode_set_and_keeps_the_mod
     assert np.array_equal(pipe.pd_force._adm.action, np.asarray(cfg.pd_force.lateral.initial_action))  # noqa: SLF001
     assert pipe.pd_force.force_setpoint_n == cfg.pd_force.force_setpoint_n
     assert pipe.mode is ControlMode.ADMITTANCE
+
+
+def test_a_moves_speed_caps_end_with_it_a_mode_switch_holds_at_the_full_limits(ur10) -> None:
+    """A gentle move_joint (UR movej v=a=0.01) set caps for that move; they used to survive a
+    switch to ADMITTANCE and back, and the POSITION hold of an arm under way was then planned
+    at 0.01 rad/s^2: seconds and a third of a radian to stop instead of tens of ms."""
+    def stop_after_switch(slow_move_first: bool) -> tuple[float, float]:
+        pipe = ControlPipeline(PipelineConfig(), ur10)
+        q, dq, t = Q0.copy(), np.zeros(6), 0.0
+
+        def tick() -> None:
+            nonlocal q, dq, t
+            t += DT
+            out = pipe.tick(ArmState(t, q, dq, Pose.identity()), np.zeros(6), t)
+            q, dq = out.q_cmd_rad, out.dq_cmd_rad_s
+
+        tick()
+        if slow_move_first:
+            pipe.set_joint_target(q + np.r_[0.0005, 0, 0, 0, 0, 0], speed_rad_s=0.01, accel_rad_s2=0.01)
+            for _ in range(600):
+                tick()
+        pipe.select(ControlMode.ADMITTANCE)
+        T = pipe.controller.reference
+        T[0, 3] += 0.10
+        pipe.set_target_pose(T)
+        for _ in range(500):
+            tick()
+        assert np.max(np.abs(dq)) > 0.05  # under way at the switch
+        q_sw = q.copy()
+        pipe.select(ControlMode.POSITION)
+        assert pipe.smoother.goal_limits == (None, None)
+        n = 0
+        while np.max(np.abs(dq)) > 1e-6 and n < 5000:
+            tick()
+            n += 1
+        return n * DT, float(np.max(np.abs(q - q_sw)))
+
+    t_plain, d_plain = stop_after_switch(False)
+    t_after, d_after = stop_after_switch(True)
+    assert t_plain < 0.2
+    assert t_after == pytest.approx(t_plain, abs=0.01) and d_after == pytest.approx(d_plain, abs=1e-4)
