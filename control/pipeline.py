@@ -506,6 +506,26 @@ class ControlPipeline:
         """A straight-line move is under way."""
         return self._path is not None
 
+    def hold(self, arm_state: object, decel_rad_s2: float | None = None) -> None:
+        """Stop where the arm is and hold, in any mode and in RECOVERY too (holding moves
+        nothing toward a violation). POSITION: ruckig restarts at the measured state with no
+        target and brakes, each joint at most ``decel_rad_s2`` (at least
+        MIN_GOAL_ACCEL_RAD_S2; at most the smoother's limits; None: those limits) until the
+        next move. ADMITTANCE / PD_FORCE: the reference stops where it is (the compliant
+        controller keeps yielding to contact). Joint target and linear path are dropped."""
+        if decel_rad_s2 is not None:
+            d = float(decel_rad_s2)
+            if not math.isfinite(d) or d <= 0.0:
+                raise LimitViolation(f"stop: deceleration must be finite and > 0, got {decel_rad_s2!r}")
+            decel_rad_s2 = max(d, MIN_GOAL_ACCEL_RAD_S2)
+        if self._mode is ControlMode.POSITION:
+            self.reset_reference(arm_state)
+            self.smoother.set_goal_limits(None, decel_rad_s2)
+        else:
+            self._q_joint_target = None
+            self._path = None
+            self._goal = self.controller.reference.copy()
+
     def set_target_pose(self, T_base: np.ndarray, now_s: float | None = None,
                         frame: str | None = None) -> None:
         """Target of the reference pose for ADMITTANCE/PD_FORCE. ``T_base`` is

@@ -470,12 +470,10 @@ class ControlLoop:
             p.safety.disarm_watchdog()
             return ""
         if t == m.MsgType.STOP:
-            p.safety.disarm_watchdog()
-            if p.mode is ControlMode.POSITION:
-                # Hold: ruckig restarts at the measured state with no target and brakes.
-                p.reset_reference(self._last_state)
-            else:
-                p.set_target_pose(p.controller.reference)
+            if p.mode is ControlMode.POSITION and self._last_state is None:
+                raise LimitViolation("stop: no arm state yet")
+            p.hold(self._last_state, msg.decel_rad_s2)  # type: ignore[attr-defined]
+            p.safety.disarm_watchdog()  # a hold is not a command stream
             return ""
         if t == m.MsgType.STIFFNESS:
             p.set_stiffness_action(msg.values, now_s)  # type: ignore[attr-defined]

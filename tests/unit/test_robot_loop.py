@@ -450,3 +450,47 @@ def test_a_world_reset_starts_the_episode_on_the_configured_stiffness() -> None:
         loop.shutdown()
     finally:
         hw.close()
+
+
+@pytest.mark.parametrize("decel", [2.0, 6.0])
+def test_a_stop_decelerates_at_the_deceleration_it_asks_for(decel: float) -> None:
+    """cmd/stop's decel_rad_s2 was ignored: every stop braked at the smoother's limits."""
+    hw = build_hardware("sim", 500.0, True)  # the fake arm reports no joint speed
+    sink = ListSink()
+    loop = ControlLoop(hw, sink, LoopConfig(rate_hz=500.0, lockstep=True))
+    loop.start()
+    run(loop, 2)
+    q0 = sink.states[-1].q_rad.copy()
+    loop.submit("cmd/move_joint", m.MoveJoint(q0 + np.array([2.0, 0, 0, 0, 0, 0]), 1.0, 3.0))
+    run(loop, 400)  # at cruise speed (the fake arm tracks the command)
+    v = sink.states[-1].dq_rad_s[0]
+    assert v == pytest.approx(1.0, abs=0.01)
+    q_at = sink.states[-1].q_rad[0]
+    loop.submit("cmd/stop", m.Stop(decel, seq=5))
+    run(loop, 800)
+    assert sink.acks[-1].accepted and sink.acks[-1].command_seq == 5
+    assert abs(sink.states[-1].dq_rad_s[0]) < 1e-6
+    travelled = sink.states[-1].q_rad[0] - q_at
+    assert travelled == pytest.approx(v * v / (2 * decel), rel=0.15)  # plus jerk-limited rounding
+    loop.shutdown()
+    hw.close()
+
+
+def test_a_stop_in_recovery_is_accepted_and_holds_in_a_compliant_mode() -> None:
+    """It was refused (set_target_pose refuses in RECOVERY) after it had disarmed the
+    watchdog: a rejected command that had changed state."""
+    loop, sink = make_loop(force_limit_n=20.0)
+    run(loop, 2)
+    loop.submit("cmd/controller", m.SelectController(int(m.ControllerMode.ADMITTANCE)))
+    run(loop, 2, feed=True)
+    loop.hw.devices.ft.wrench = np.array([0.0, 0.0, 35.0, 0.0, 0.0, 0.0])
+    run(loop, 2, feed=True)
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=3))
+    run(loop, 2, feed=True)
+    assert loop.pipe.safety.recovery
+    loop.submit("cmd/stop", m.Stop(seq=7))
+    run(loop, 1, feed=True)
+    ack = [a for a in sink.acks if a.command_type == m.MsgType.STOP][-1]
+    assert ack.accepted and ack.command_seq == 7, ack
+    assert np.array_equal(loop.pipe._goal, loop.pipe.controller.reference)  # noqa: SLF001
+    loop.shutdown()
