@@ -607,6 +607,7 @@ class ControlLoop:
         self._estop = False
         self._device_fault = ""
         self._reset_requested = None
+        self._watchdog_expired = False  # the reset disarms it: no "cleared" event to come
         self._read_devices(now)
         st = self._last_state
         if st is None:
@@ -680,7 +681,9 @@ class ControlLoop:
             self.counters.protective_stops += 1
             self._arm_protective_stop(verdict.reason or "protective stop")
             self._publish_event(rule_of(verdict.reason), verdict.reason or "protective stop", now)
-        wd = verdict.decelerate and not verdict.protective_stop
+        # While latched the watchdog's state is unknown to the verdict: it stays as it was (a
+        # stop during watchdog braking is not "commands arrive again").
+        wd = self._watchdog_expired if verdict.protective_stop else verdict.decelerate
         if wd != self._watchdog_expired:
             self._watchdog_expired = wd
             tmo = self.pipe.safety.cfg.watchdog_timeout_s

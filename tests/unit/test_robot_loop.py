@@ -494,3 +494,42 @@ def test_a_stop_in_recovery_is_accepted_and_holds_in_a_compliant_mode() -> None:
     assert ack.accepted and ack.command_seq == 7, ack
     assert np.array_equal(loop.pipe._goal, loop.pipe.controller.reference)  # noqa: SLF001
     loop.shutdown()
+
+
+def test_no_false_watchdog_cleared_event_on_a_stop_or_a_world_reset() -> None:
+    """A stop that latched while the watchdog braked published "watchdog cleared: commands
+    arrive again" (none came) and "expired" again after the reset; a world reset published
+    "cleared" too."""
+    loop, sink = make_loop(watchdog_timeout_s=0.02)
+    run(loop, 1)
+    q = sink.states[-1].q_rad.copy()
+    for _ in range(5):
+        loop.submit("cmd/servo_joint", m.ServoJoint(q))
+        run(loop, 1)
+    run(loop, 30)  # the stream ended: expired
+    n0 = len(sink.safeties)
+    loop.submit("cmd/emergency_stop", m.EmergencyStop("operator"))
+    run(loop, 3)
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=2))
+    run(loop, 3)
+    reasons = [e.reason for e in sink.safeties[n0:] if e.event]
+    assert reasons == ["emergency stop: operator", "protective stop reset"], reasons
+    loop.submit("cmd/servo_joint", m.ServoJoint(q))  # commands again: now it clears
+    run(loop, 1)
+    assert [e.reason for e in sink.safeties[n0:] if e.event][-1].startswith("watchdog cleared")
+    loop.shutdown()
+    hw = build_hardware("sim", 500.0, True)  # reset_world needs a world
+    sink = ListSink()
+    loop = ControlLoop(hw, sink, LoopConfig(rate_hz=500.0, lockstep=True))
+    loop.start()
+    loop.submit("cmd/servo_joint", m.ServoJoint(hw.devices.arm.read().q_rad))
+    for _ in range(80):
+        loop.tick()
+    assert any(e.event and e.rule == m.SafetyRule.WATCHDOG for e in sink.safeties)
+    n1 = len(sink.safeties)
+    loop.reset_world(None)
+    for _ in range(3):
+        loop.tick()
+    assert [e.reason for e in sink.safeties[n1:] if e.event] == ["world reset"]
+    loop.shutdown()
+    hw.close()
