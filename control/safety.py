@@ -174,6 +174,13 @@ _RECOVERY_CLASS = {"force": "wrench", "torque": "wrench", "joint": "joint", "wor
 """Violations a reset may recover from, and the recovery they start (force and torque are one:
 backing out of a contact changes both)."""
 _RECOVERABLE = tuple(_RECOVERY_CLASS)
+_RECOVERY_SIGNIFICANT = 0.05
+"""In RECOVERY, a force or torque gives a direction to move along (or not against) when it is
+over this fraction of its limit (5 N, 0.05 N*m by default; below, its direction is noise)."""
+_RECOVERY_INTO_M = 1e-4
+_RECOVERY_INTO_RAD = 1e-3
+"""Tolerances of "into the contact": a target this far (m along the force, rad about the
+torque) against the load is refused (IK and rounding leave smaller components)."""
 _WRENCH_EMA = 0.3
 """Weight of the newest sample in RECOVERY's force/torque average (about 3 ticks)."""
 
@@ -350,14 +357,26 @@ class SafetySupervisor:
         rv, t = matrix_to_rotvec(T1[:3, :3] @ R0.T), R0 @ w[3:]
         dn, fn = float(np.linalg.norm(d)), float(np.linalg.norm(f))
         rn, tn = float(np.linalg.norm(rv)), float(np.linalg.norm(t))
-        # within 60 degrees of the force (translation) or of the torque (rotation)
-        if dn > 1e-9 and fn > 1e-6 and float(d @ f) >= 0.5 * dn * fn:
+        # Directions count where the load is significant (a torque at noise level has none).
+        # Accepted: within 60 degrees of the force (translation) or of the torque (rotation),
+        # and no component into either: a retreat that also pushes or turns into the contact
+        # is refused (it used to pass when either test passed).
+        c = self.cfg
+        sig_f = fn > _RECOVERY_SIGNIFICANT * c.force_limit_n
+        sig_t = tn > _RECOVERY_SIGNIFICANT * c.torque_limit_nm
+        df, rt = float(d @ f), float(rv @ t)
+        away = ((sig_f and dn > 1e-9 and df >= 0.5 * dn * fn)
+                or (sig_t and rn > 1e-9 and rt >= 0.5 * rn * tn))
+        into_f = sig_f and df < -_RECOVERY_INTO_M * fn
+        into_t = sig_t and rt < -_RECOVERY_INTO_RAD * tn
+        if away and not into_f and not into_t:
             return None
-        if rn > 1e-9 and tn > 1e-9 and float(rv @ t) >= 0.5 * rn * tn:
-            return None
+        why = (": it pushes further into the contact" if into_f else ": it turns against the external torque"
+               if into_t else "")
         return (f"recovery from '{self._rec_reason}': the target does not move the tool away from the "
-                f"contact; move along the external force {np.round(f / max(fn, 1e-12), 3).tolist()} "
-                f"or turn along the external torque {np.round(t / max(tn, 1e-12), 3).tolist()} (base axes)")
+                f"contact{why}; move along the external force "
+                f"{np.round(f / max(fn, 1e-12), 3).tolist()} or turn along the external torque "
+                f"{np.round(t / max(tn, 1e-12), 3).tolist()} (base axes), and not against either")
 
     # ---------------------------------------------------------------- checks
     def _workspace_violation(self, q: np.ndarray) -> str | None:

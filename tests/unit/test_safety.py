@@ -127,6 +127,30 @@ def test_recovery_accepts_only_targets_that_back_away_from_the_contact(sup, ur10
     assert sup2.recovery_violation(_move_ft_along(ur10, Q0, np.zeros(3), np.array([-0.01, 0, 0]))) is not None
 
 
+def test_recovery_refuses_a_retreat_that_also_pushes_or_turns_into_the_contact(ur10) -> None:
+    """Either test passing used to accept: a push 2 cm further into a 150 N contact passed when
+    it also turned a little along a small (within-limit) torque."""
+    R = ur10.fk(Q0, "ft_sensor")[:3, :3]
+    f_b, t_b = np.array([0.0, 0.0, 150.0]), np.array([0.0, 0.0, 0.2])  # force over, torque within
+    sup = SafetySupervisor(SafetyConfig(), ur10)
+    sup.check(_state(), np.concatenate([R.T @ f_b, R.T @ t_b]), 0.0)
+    assert sup.reset() and sup.recovery
+    turn = np.array([0.0, 0.0, 0.005])
+    into_and_turn = _move_ft_along(ur10, Q0, np.array([0.0, 0.0, -0.02]), turn)
+    why = sup.recovery_violation(into_and_turn)
+    assert why is not None and "pushes further into the contact" in why
+    assert sup.recovery_violation(_move_ft_along(ur10, Q0, np.array([0.0, 0.0, 0.01]), turn)) is None
+    # backing away while turning against a significant torque is refused too
+    against = _move_ft_along(ur10, Q0, np.array([0.0, 0.0, 0.01]), -turn)
+    assert "turns against the external torque" in sup.recovery_violation(against)
+    # a torque at noise level gives no direction: turning either way with the retreat is fine
+    sup2 = SafetySupervisor(SafetyConfig(), ur10)
+    sup2.check(_state(), np.concatenate([R.T @ f_b, R.T @ np.array([0.0, 0.0, 0.02])]), 0.0)
+    assert sup2.reset() and sup2.recovery
+    assert sup2.recovery_violation(_move_ft_along(ur10, Q0, np.array([0.0, 0.0, 0.01]), -turn)) is None
+    assert sup2.recovery_violation(_move_ft_along(ur10, Q0, np.array([0.0, 0.0, -0.02]), turn)) is not None
+
+
 def test_joint_limit_recovery(ur10) -> None:
     hi = np.full(6, 2 * np.pi)
     hi[5] = 0.5
