@@ -270,6 +270,12 @@ class ControlPipeline:
                 kinematics.fk(q0, f)
             except Exception as e:  # noqa: BLE001 - unknown frame names
                 raise ConfigError(f"safety.workspace_frames: {f!r} is not a frame of the arm: {e}") from e
+        kcap = np.asarray(c.safety.stiffness_max, dtype=np.float64)
+        for name, ac in (("admittance", c.admittance), ("pd_force.lateral", c.pd_force.lateral)):
+            # Any action in [0, 1] (the initial one included) maps into [k_min, k_max]: a k_max
+            # over the cap would let a policy or the config apply what safety forbids.
+            if np.any(np.asarray(ac.k_max, dtype=np.float64) > kcap):
+                raise ConfigError(f"{name}.k_max {list(ac.k_max)} exceeds safety.stiffness_max {kcap.tolist()}")
         T_ft_ctrl = np.linalg.inv(T_b_ft0) @ T_b_ctrl0
         self._T_tool0_ctrl = np.linalg.inv(T_b_tool0) @ T_b_ctrl0
         wcfg = dataclasses.replace(
@@ -569,9 +575,8 @@ class ControlPipeline:
         """Stiffness action in [0, 1]^6 for both Cartesian controllers. Raises LimitViolation
         (NaN/inf/len/range, or a resulting K over safety.stiffness_max); never applied then."""
         a = self.safety.validate_stiffness_action(a6)
-        ac = self.cfg.admittance
-        k = np.asarray(ac.k_min) + a * (np.asarray(ac.k_max) - np.asarray(ac.k_min))
-        self.safety.validate_stiffness(k)
+        for ac in (self.cfg.admittance, self.cfg.pd_force.lateral):  # each from its own range
+            self.safety.validate_stiffness(np.asarray(ac.k_min) + a * (np.asarray(ac.k_max) - np.asarray(ac.k_min)))
         self.admittance.set_stiffness_action(a)
         self.pd_force.set_stiffness_action(a)
         self._feed(now_s)

@@ -449,3 +449,23 @@ def test_a_moves_speed_caps_end_with_it_a_mode_switch_holds_at_the_full_limits(u
     t_after, d_after = stop_after_switch(True)
     assert t_plain < 0.2
     assert t_after == pytest.approx(t_plain, abs=0.01) and d_after == pytest.approx(d_plain, abs=1e-4)
+
+
+@pytest.mark.parametrize("which", ["admittance", "pd_force"])
+def test_a_controller_that_could_exceed_the_stiffness_cap_is_refused_at_build(ur10, which: str) -> None:
+    """The cap was checked against the admittance's range alone: a pd_force.lateral.k_max of
+    5e4 N/m applied 5e4 with stiffness_max 1e4, and an initial action was never checked."""
+    from pdlor.control.admittance import AdmittanceConfig
+    from pdlor.control.pd_force import PdForceConfig
+    from pdlor.errors import ConfigError
+
+    hot = AdmittanceConfig(k_max=(5e4, 5e4, 5e4, 100.0, 100.0, 100.0))
+    cfg = (PipelineConfig(admittance=hot) if which == "admittance"
+           else PipelineConfig(pd_force=PdForceConfig(lateral=hot)))
+    with pytest.raises(ConfigError, match="exceeds safety.stiffness_max"):
+        ControlPipeline(cfg, ur10)
+    # at the cap exactly: built, and every action stays within it in both controllers
+    at_cap = AdmittanceConfig(k_max=(1e4, 1e4, 1e4, 200.0, 200.0, 200.0))
+    pipe = ControlPipeline(PipelineConfig(admittance=at_cap, pd_force=PdForceConfig(lateral=at_cap)), ur10)
+    pipe.set_stiffness_action(np.ones(6))
+    assert np.all(pipe.pd_force._adm.stiffness <= 1e4) and np.all(pipe.admittance.stiffness <= 1e4)  # noqa: SLF001
