@@ -211,6 +211,8 @@ class SafetySupervisor:
         self._reason: str | None = None
         self._estop = False
         self._active: str | None = None  # cause seen in the latest check
+        self.reset_refusal: str | None = None
+        """Why the latest :meth:`reset` was refused (None after one that released the stop)."""
         self._kind: str | None = None  # its rule: mode, state, force, torque, joint, speed, workspace
         self._recovery = False
         self._rec_kind: str | None = None
@@ -270,6 +272,7 @@ class SafetySupervisor:
         latest check saw no cause, or to RECOVERY (see the module docstring) when a force,
         torque, joint-limit or workspace violation persists (``recovery_enabled`` and
         ``allow_recovery``). False, and still latched, while any other cause persists."""
+        self.reset_refusal = self._active  # why a refused reset was refused (None: released)
         if self._active is not None:
             if not (allow_recovery and self.cfg.recovery_enabled and self._kind in _RECOVERABLE):
                 return False
@@ -277,6 +280,14 @@ class SafetySupervisor:
             levels = self._levels(kind, self._last_q, self._last_wrench)
             if not all(math.isfinite(v) for v in levels):
                 return False  # nothing to compare a recovery with
+            first = self._kind
+            other = self._state_violation(self._last_q, None, self._last_wrench, None, skip=kind)
+            self._kind = first
+            if other is not None:
+                # RECOVERY judges one violation; the other would latch again on the next tick
+                # (a reset accepted, then re-tripped, for ever). Refused, saying why.
+                self.reset_refusal = f"{self._active}, and {other}: RECOVERY backs out of one violation at a time"
+                return False
             self._recovery = True
             self._rec_kind = kind
             self._rec_reason = self._active
@@ -284,6 +295,7 @@ class SafetySupervisor:
             self._rec_ema = levels
         else:
             self._recovery = False
+        self.reset_refusal = None
         self._latched = False
         self._estop = False
         self._reason = None
@@ -497,18 +509,16 @@ class SafetySupervisor:
     def joint_command_violation(self, q_cmd: np.ndarray, q_now: np.ndarray | None,
                                 dt_s: float | None, workspace: bool = True) -> str | None:
         """Why ``q_cmd`` must not be sent, or None. Non-raising form for the control loop.
-        In RECOVERY from a joint-limit violation, a command beyond the limits is accepted when
-        it is no further beyond them than ``q_now`` (moving back)."""
+        In RECOVERY from a joint-limit or workspace violation, a command beyond the limits or
+        outside the box is accepted when it is no further out than ``q_now`` (None: the arm at
+        the latest check), i.e. on the way back."""
         q = np.asarray(q_cmd, dtype=np.float64)
         if q.shape != (6,) or not all_finite(q):
             return "joint command not finite or not 6 values"
         ql = q.tolist()
         lo, hi = self._qlo_l, self._qhi_l
-        if not all(lo[j] <= ql[j] <= hi[j] for j in range(6)):
-            back = (self._recovery and self._rec_kind == "joint" and q_now is not None
-                    and self._joint_excess(q) <= self._joint_excess(np.asarray(q_now, dtype=np.float64)) + 1e-12)
-            if not back:
-                return "joint command beyond the joint limits"
+        if not all(lo[j] <= ql[j] <= hi[j] for j in range(6)) and not self._no_further_out("joint", q, q_now):
+            return "joint command beyond the joint limits"
         if q_now is not None and dt_s is not None and dt_s > 0.0:
             qn = np.asarray(q_now, dtype=np.float64).tolist()
             m = self._dqmax_l
@@ -517,7 +527,23 @@ class SafetySupervisor:
                 speed = [abs(ql[j] - qn[j]) / dt_s for j in range(6)]
                 j = max(range(6), key=lambda i: speed[i] - m[i])
                 return f"joint command implies {speed[j]:.3f} rad/s on joint {j} (limit {m[j]:.3f})"
-        return self._workspace_violation(q) if workspace else None
+        if not workspace:
+            return None
+        why = self._workspace_violation(q)
+        return None if why is not None and self._no_further_out("workspace", q, q_now) else why
+
+    def _no_further_out(self, kind: str, q: np.ndarray, q_now: object) -> bool:
+        """In RECOVERY from a joint-limit or workspace violation (``kind``): ``q`` lies no
+        further beyond the limits / outside the box than ``q_now`` (None: the arm at the latest
+        check), so it may be commanded on the way back: every point of a move back into the box
+        starts outside it."""
+        if not (self._recovery and self._rec_kind == kind):
+            return False
+        ref = q_now if q_now is not None else self._last_q
+        if ref is None:
+            return False
+        excess = self._joint_excess if kind == "joint" else self._box_excess
+        return excess(q) <= excess(np.asarray(ref, dtype=np.float64)) + 1e-12
 
     def validate_joint_command(self, q_cmd: np.ndarray, arm_state: object | None = None,
                                dt_s: float | None = None) -> np.ndarray:

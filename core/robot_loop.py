@@ -791,7 +791,7 @@ class ControlLoop:
             self._publish_ack(m.CommandAck(int(m.MsgType.RESET_PROTECTIVE_STOP), True, reset[1], why,
                                            stamp_s=now_s))
             return False
-        why = self.pipe.safety.reason or "cause persists"
+        why = self.pipe.safety.reset_refusal or self.pipe.safety.reason or "cause persists"
         self._arm_protective_stop(why)
         self._reject_reset(reset, f"reset refused, the cause persists: {why}")
         return True

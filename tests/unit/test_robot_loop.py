@@ -533,3 +533,31 @@ def test_no_false_watchdog_cleared_event_on_a_stop_or_a_world_reset() -> None:
     assert [e.reason for e in sink.safeties[n1:] if e.event] == ["world reset"]
     loop.shutdown()
     hw.close()
+
+
+def test_in_workspace_recovery_a_move_pose_back_into_the_box_is_accepted() -> None:
+    """It was refused at 9 % of its path: the first points of a move back are still outside."""
+    from pdlor.geometry import Pose
+
+    probe, _ = make_loop()
+    kin = probe.hw.kinematics
+    q = probe._last_state.q_rad.copy()  # noqa: SLF001
+    z = float(kin.fk(q, "flange")[2, 3])
+    probe.shutdown()
+    loop, sink = make_loop(workspace_max_b_m=(1.3, 1.3, z - 0.02))  # starts 2 cm above the box
+    run(loop, 2)
+    assert loop.pipe.safety.latched
+    loop.submit("cmd/reset_protective_stop", m.ResetProtectiveStop(seq=1))
+    run(loop, 2)
+    assert loop.pipe.safety.recovery
+    goal = kin.fk(q, "tool0")
+    goal[2, 3] -= 0.05
+    P = Pose.from_matrix(goal)
+    loop.submit("cmd/move_pose", m.MovePose(np.r_[P.position_m, P.quat_xyzw], 0.05, 0.5, seq=2))
+    run(loop, 1)
+    ack = sink.acks[-1]
+    assert ack.command_seq == 2 and ack.accepted, ack.reason
+    run(loop, 2000)
+    assert not loop.pipe.safety.recovery and not loop.pipe.safety.latched  # back inside: NORMAL
+    assert float(kin.fk(sink.states[-1].q_rad, "flange")[2, 3]) < z - 0.02
+    loop.shutdown()

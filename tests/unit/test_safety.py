@@ -191,6 +191,44 @@ def test_workspace_recovery(ur10) -> None:
     assert sup.check(_state(q=down), ZERO_W, 0.01) == OK and not sup.recovery
 
 
+def test_workspace_recovery_accepts_commands_on_the_way_back_that_are_still_outside(ur10) -> None:
+    """A move back into the box starts outside it: its first points, and a target that gets
+    closer without arriving, used to be refused as "outside the workspace box" (a move_pose
+    back was refused at 9 % of its path). No further out than the arm is now: accepted."""
+    p = ur10.fk(Q0, "flange")[:3, 3]
+    cfg = SafetyConfig(workspace_min_b_m=(-1.3, -1.3, -0.1), workspace_max_b_m=(1.3, 1.3, p[2] - 0.02))
+    sup = SafetySupervisor(cfg, ur10)
+    J = ur10.jacobian(Q0, "flange")
+    closer = Q0 + np.linalg.solve(J, np.array([0, 0, -0.01, 0, 0, 0]))  # still 1 cm outside
+    further = Q0 + np.linalg.solve(J, np.array([0, 0, 0.01, 0, 0, 0]))
+    assert "workspace box" in sup.joint_command_violation(closer, None, None)  # NORMAL: outside is outside
+    assert sup.check(_state(), ZERO_W, 0.0).protective_stop
+    assert sup.reset() and sup.recovery
+    assert sup.joint_command_violation(closer, None, None) is None
+    assert sup.validate_joint_command(closer) is not None
+    assert "workspace box" in sup.joint_command_violation(further, None, None)
+    assert "workspace box" in sup.joint_command_violation(further, Q0, None)
+    with pytest.raises(LimitViolation):
+        sup.validate_joint_command(further)
+
+
+def test_a_reset_with_two_recoverable_violations_is_refused_saying_both(ur10) -> None:
+    """Pressed into a surface below the box floor: force over the limit and the flange outside
+    the box. The reset used to be accepted into RECOVERY for the first, and the second latched
+    the stop again on the next tick, every time (a trip per reset, no motion ever)."""
+    R = ur10.fk(Q0, "ft_sensor")[:3, :3]
+    p = ur10.fk(Q0, "flange")[:3, 3]
+    cfg = SafetyConfig(force_limit_n=20.0, workspace_min_b_m=(-1.3, -1.3, float(p[2]) + 0.005))
+    sup = SafetySupervisor(cfg, ur10)
+    w = np.concatenate([R.T @ np.array([0.0, 0.0, 35.0]), np.zeros(3)])
+    assert sup.check(_state(), w, 0.0).protective_stop
+    assert sup.reset() is False and sup.latched and not sup.recovery
+    assert "force 35.0 N" in sup.reset_refusal and "workspace box" in sup.reset_refusal
+    # one of them gone (the force): the reset enters RECOVERY for the other
+    assert sup.check(_state(), ZERO_W, 0.01).protective_stop
+    assert sup.reset() is True and sup.recovery and sup.reset_refusal is None
+
+
 def test_just_under_limits_is_ok(sup) -> None:
     assert sup.check(_state(), np.array([0, 0, -99.9, 0.0, 0.0, 0.99]), 0.0).ok
 
