@@ -26,6 +26,7 @@ import dataclasses
 import math
 import numbers
 import os
+import secrets
 import struct
 import threading
 import time
@@ -113,7 +114,10 @@ class RobotClient:
         self._acks: dict[tuple[int, int], m.CommandAck] = {}
         self.last_rejection: m.CommandAck | None = None
         self._callbacks: list[Callable[[m.ArmStateMsg], None]] = []
-        self._seq = 0
+        # Acks go to every client of a daemon and name the command by (type, seq): a random
+        # start keeps two clients' sequences apart (both started at 1, and one client's wait
+        # took the other's ack: a valid move reported rejected, an invalid one accepted).
+        self._seq = secrets.randbits(32)
         self._alive = False
         self._info: dict[str, Any] | None = None
         self._camera_subscribed = False
@@ -330,6 +334,8 @@ class RobotClient:
                     raise DeviceTimeoutError(f"no arm state from {self.robot_id!r} within {timeout_s:g} s"
                                              f"{'' if self._alive else ' (daemon gone)'}")
                 self._state_cond.wait(left)
+            if not self._alive:  # a dead daemon's last state is not an answer
+                raise self._gone()
             return self._state
 
     def next_state(self, timeout_s: float = 1.0, busy_wait: bool = False) -> m.ArmStateMsg:
@@ -398,18 +404,27 @@ class RobotClient:
     def wait_until(self, predicate: Callable[[m.ArmStateMsg], bool], timeout_s: float = 10.0) -> m.ArmStateMsg:
         """Block until an arm state satisfies ``predicate``; DeviceTimeoutError otherwise."""
         deadline = time.monotonic() + _timeout(timeout_s)
-        with self._state_cond:
-            while True:
-                st = self._state
-                if st is not None and predicate(st):
-                    return st
-                if not self._alive:
-                    raise self._gone()
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise DeviceTimeoutError(f"condition not reached within {timeout_s:g} s (last state tick "
-                                             f"{st.tick if st else None})")
-                self._state_cond.wait(min(left, 0.1))
+        judged: m.ArmStateMsg | None = None
+        while True:
+            with self._state_cond:
+                while True:
+                    st = self._state
+                    if not self._alive:
+                        raise self._gone()
+                    if st is not None and st is not judged:
+                        break
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise DeviceTimeoutError(f"condition not reached within {timeout_s:g} s (last state tick "
+                                                 f"{st.tick if st else None})")
+                    self._state_cond.wait(min(left, 0.1))
+            # Outside the lock: a predicate may call the client (safety_events(), command());
+            # under it, that deadlocked and stopped the state callbacks.
+            if predicate(st):
+                return st
+            judged = st
+            if time.monotonic() >= deadline:
+                raise DeviceTimeoutError(f"condition not reached within {timeout_s:g} s (last state tick {st.tick})")
 
     # ------------------------------------------------------------------ camera
     def subscribe_camera(self) -> None:
@@ -499,11 +514,14 @@ class RobotClient:
             m.decode(payload)  # (its type is the one just encoded)
         except (ProtocolError, struct.error, TypeError, ValueError, AttributeError, OverflowError) as e:
             raise LimitViolation(f"{msg.TYPE.name.lower()} not sent: {e}") from None
+        key = (int(msg.TYPE), seq)
+        if wait:
+            with self._ack_cond:
+                self._acks.pop(key, None)  # only an ack that comes after the put answers it
         pub.put(payload)
         if not wait:
             return None
         deadline = time.monotonic() + _timeout(timeout_s)
-        key = (int(msg.TYPE), seq)
         with self._ack_cond:
             while key not in self._acks:
                 if not self._alive:

@@ -17,7 +17,7 @@ import pytest
 
 from pdlor import messages as m
 from pdlor.client import RobotClient
-from pdlor.errors import LifecycleError, NotConnectedError, SafetyStop
+from pdlor.errors import DeviceTimeoutError, LifecycleError, NotConnectedError, SafetyStop
 
 pytestmark = pytest.mark.hil
 
@@ -383,6 +383,11 @@ def test_waits_end_as_soon_as_a_killed_daemon_is_gone(daemon_factory) -> None:
         assert time.monotonic() - t0 < 10.0
         with pytest.raises(NotConnectedError, match="gone"):
             c.wait_until(lambda s: False, timeout_s=20.0)
+        # nor is the dead daemon's last state an answer (both returned it at once)
+        with pytest.raises(NotConnectedError, match="gone"):
+            c.wait_state()
+        with pytest.raises(NotConnectedError, match="gone"):
+            c.wait_until(lambda s: True)
         d.proc.wait(5)
 
 
@@ -404,6 +409,39 @@ def test_two_clients_share_one_daemon(rt_daemon) -> None:
         done = threading.Event()
         b.subscribe_state(lambda s: done.set())
         assert done.wait(2.0)
+
+
+def test_each_client_gets_the_ack_of_its_own_command(rt_daemon) -> None:
+    """Every client receives every ack, keyed (type, seq); all clients counted seq from 1, so a
+    client's wait took another client's ack: its valid move reported rejected, its invalid
+    move accepted."""
+    from pdlor.errors import LimitViolation
+
+    with rt_daemon.client() as a, rt_daemon.client() as b:
+        q = a.wait_state().q_rad.copy()
+        bad = q.copy()
+        bad[0] = 50.0  # beyond the joint limits: rejected by the daemon
+        b.command(m.MoveJoint(bad, 1.0, 1.4))
+        time.sleep(0.3)  # its rejection has reached a too
+        ack = a.command(m.MoveJoint(q + np.array([0.02, 0, 0, 0, 0, 0]), 1.0, 1.4), wait=True)
+        assert ack.accepted
+        b.command(m.MoveJoint(q, 1.0, 1.4))  # accepted
+        time.sleep(0.3)
+        with pytest.raises(LimitViolation, match="joint limits"):
+            a.command(m.MoveJoint(bad, 1.0, 1.4), wait=True)
+
+
+def test_a_wait_until_predicate_may_call_the_client(rt_daemon) -> None:
+    """The predicate ran under the client's lock: calling safety_events() in it deadlocked
+    the wait (deaf to its timeout) and stopped the state callbacks."""
+    with rt_daemon.client() as c:
+        t0 = time.monotonic()
+        seen = []
+        st = c.wait_until(lambda s: seen.append(len(c.safety_events())) or len(seen) >= 3, timeout_s=3.0)
+        assert len(seen) == 3 and time.monotonic() - t0 < 3.0
+        assert c.wait_state(newer_than_tick=st.tick).tick > st.tick  # callbacks still deliver
+        with pytest.raises(DeviceTimeoutError):
+            c.wait_until(lambda s: bool(c.safety_events()) and False, timeout_s=0.3)
 
 
 @pytest.mark.slow
