@@ -63,6 +63,12 @@ _F = S  # N -> kg*mm/s^2
 _T = S * S  # N*m -> kg*mm^2/s^2
 _GRAVITY_M_S2 = 9.80665
 _MAX_COMPOUND = 16  # PyBullet's limit on children of one compound collision shape
+_MAX_JOINT_SPEED = 1.0e5
+"""Gantry joint speed cap, cell units/s (100 m/s, 1e5 rad/s). Bullet clamps every multibody
+joint speed to maxJointVelocity, default 100 units/s: 0.1 m/s in millimetres, below the
+flange speeds the cell must follow (the drive then pushes against the clamp, and the sensor
+reads the drive force in free space). This cap is far above any drive speed, a guard
+against a numerical blow-up only."""
 
 # Gantry frame G: the cell frame rotated by pi about x, so that G's z points down (the
 # insertion direction of a flange whose pegs point down).
@@ -137,10 +143,18 @@ class ContactCellConfig:
     drive bandwidth is gain / time_step_s: 0.4 at 1 ms = the probe's 0.2 at 0.5 ms)."""
     drive_velocity_gain: float = 1.0
     """POSITION_CONTROL velocityGain."""
+    position_drive_speed_m_s: float = 0.1
+    """'position' mode: top speed of the prismatic motors, m/s (the motors drive no faster; no
+    force pushes against the limit, unlike Bullet's joint speed clamp). The probe's gantry: its
+    jam depths were validated at this speed (until the clamp was lifted, it was Bullet's
+    default in millimetres); a faster lunge when a wedge slips drives a tilted peg deeper.
+    Below the arm's speeds: a hosted cell wants the 'spring' drive (the default)."""
     max_flange_speed_m_s: float = 0.2
-    """Commanded-pose rate limit applied per physics step (keeps a bad command from tunnelling)."""
+    """Commanded-pose rate limit applied per physics step (keeps a bad command from tunnelling).
+    Standalone commands only (:meth:`ContactCell.set_flange_command`): a host's pose
+    (:meth:`ContactCell.step`) is the arm's actual flange, followed as it is."""
     max_flange_rate_rad_s: float = 2.0
-    """Commanded-orientation rate limit per physics step, rad/s."""
+    """Commanded-orientation rate limit per physics step, rad/s (standalone commands only)."""
 
     def __post_init__(self) -> None:
         check_finite_fields(self)  # NaN or inf in any number: refused here, not found later
@@ -157,7 +171,7 @@ class ContactCellConfig:
             raise ConfigError("drive_force_limit_n must be 3 values > 0")
         for name in ("payload_mass_kg", "carriage_mass_kg",
                      "drive_torque_limit_nm", "drive_position_gain", "max_flange_speed_m_s",
-                     "max_flange_rate_rad_s"):
+                     "max_flange_rate_rad_s", "position_drive_speed_m_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be > 0, got {v}")
@@ -340,6 +354,8 @@ class ContactCell:
         for j in range(6):
             pb.changeDynamics(gid, j, localInertiaDiagonal=inertia_c, linearDamping=0.0,
                               angularDamping=0.0, jointDamping=0.0, physicsClientId=c)
+            # a call of its own: given with localInertiaDiagonal, PyBullet drops the inertia
+            pb.changeDynamics(gid, j, maxJointVelocity=_MAX_JOINT_SPEED, physicsClientId=c)
         pb.changeDynamics(gid, self._payload_link, localInertiaDiagonal=inertia_mm,
                           lateralFriction=cfg.friction, linearDamping=0.0, angularDamping=0.0,
                           contactProcessingThreshold=cfg.contact_processing_threshold_m * S,
@@ -365,6 +381,7 @@ class ContactCell:
                                       - np.array([0.0, 0.0, self.ft_in_flange_m]))
         self._kp = [cfg.drive_position_gain] * 6
         self._kd = [cfg.drive_velocity_gain] * 6
+        self._motor_vmax = [cfg.position_drive_speed_m_s * S] * 3 + [_MAX_JOINT_SPEED] * 3
         self._joints = list(range(6))
 
     # ------------------------------------------------------------------ poses
@@ -426,21 +443,28 @@ class ContactCell:
     def _apply_motor(self, q: np.ndarray) -> None:
         if self._spring:
             return
-        self._pb.setJointMotorControlArray(
-            self._gantry, self._joints, self._pb.POSITION_CONTROL, targetPositions=q.tolist(),
-            targetVelocities=[0.0] * 6, forces=self._forces, positionGains=self._kp,
-            velocityGains=self._kd, physicsClientId=self._cid)
+        pb, gid, c = self._pb, self._gantry, self._cid
+        for j in self._joints:  # one call per joint: only setJointMotorControl2 takes maxVelocity
+            pb.setJointMotorControl2(gid, j, pb.POSITION_CONTROL, targetPosition=float(q[j]),
+                                     targetVelocity=0.0, force=self._forces[j],
+                                     positionGain=self._kp[j], velocityGain=self._kd[j],
+                                     maxVelocity=self._motor_vmax[j], physicsClientId=c)
 
     # ------------------------------------------------------------------ stepping
     def step_physics(self, n_steps: int = 1) -> np.ndarray:
         """Advance ``n_steps`` physics steps towards the commanded pose (rate limited).
         Returns the F/T wrench (6,) after the last step: ft_sensor frame, N and N*m."""
+        return self._advance(n_steps, self._dmax)
+
+    def _advance(self, n_steps: int, dmax: np.ndarray | float) -> np.ndarray:
+        """:meth:`step_physics` with the command's per-step increment limited to ``dmax``
+        (cell units and rad per physics step; inf: not limited)."""
         pb, c, gid = self._pb, self._cid, self._gantry
         dt = self.cfg.time_step_s
         joints = self._joints
         # the new target is approached linearly over the n steps (the commanded pose of a
         # real servo is interpolated between control updates, not stepped), rate limited
-        inc = np.clip((self._cmd_target - self._cmd_q) / n_steps, -self._dmax, self._dmax)
+        inc = np.clip((self._cmd_target - self._cmd_q) / n_steps, -dmax, dmax)
         qd_ff = inc / dt
         spring = self._spring
         k, d, ff, fmax = self._k, self._d, self._ff, self._fmax
@@ -473,8 +497,14 @@ class ContactCell:
         """Host interface (``pdlor.sim_hardware.world.ContactModel``) for the metre-scale arm
         world: command ``T_base_flange`` (4x4, m) and advance ``dt_s`` (rounded to whole physics
         steps, at least one). Returns the CONTACT wrench the tool exerts on the sensor, ft_sensor
-        frame [N, N, N, N*m, N*m, N*m]: the cell's reading minus the payload's static weight (the
-        host adds its own payload wrench). The first call after construction or :meth:`reset`
+        frame [N, N, N, N*m, N*m, N*m]: :meth:`contact_wrench_ft`, the contact forces alone. The
+        host's sensor already reads its own payload's weight and inertia; the cell's reading
+        minus its payload's weight would add the cell payload's inertia a second time.
+
+        The pose is the arm's actual flange, which the arm's own drives keep continuous at
+        whatever speed the arm moves, so it is followed without the standalone command rate
+        limits (``max_flange_speed_m_s`` is below the arm's speeds: the cell's flange lagged
+        the arm's, then jerked to a stop). The first call after construction or :meth:`reset`
         teleports the cell's flange to the commanded pose instead of dragging it there."""
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise LimitViolation(f"dt_s must be > 0, got {dt_s}")
@@ -483,8 +513,8 @@ class ContactCell:
             self._pending_teleport = False
         else:
             self.set_flange_command(T_base_flange, "base")
-        n = max(1, int(round(dt_s / self.cfg.time_step_s)))
-        return self.step_physics(n) - self.payload_weight_ft()
+        self._advance(max(1, int(round(dt_s / self.cfg.time_step_s))), math.inf)
+        return self.contact_wrench_ft()
 
     def reset(self) -> None:
         """Host reset hook: the next :meth:`step` re-seats the flange at its commanded pose."""

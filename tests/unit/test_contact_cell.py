@@ -92,6 +92,60 @@ def test_rest_reading_is_payload_weight_and_matches_contact_sum(cell):
     assert w[2] < -30.0 and r.final_depth_m < 0.05e-3
 
 
+def _cruise(c: ContactCell, v: float) -> tuple[float, float, float]:
+    """Command the flange from 5 cm above tool 0 along the cell's x, up to ``v`` at 5 m/s^2, a
+    command every 2 ms; while cruising: (largest |F - payload weight| in N, largest distance
+    of the flange from the command in m, the flange's mean speed in m/s)."""
+    T0 = c.goal_flange_pose_cell(0)
+    T0[2, 3] += 0.05  # free space
+    c.reset_flange(T0, "cell")
+    weight = c.payload_weight_ft()
+    T = T0.copy()
+    x, speed, worst_f, worst_lag, x60 = 0.0, 0.0, 0.0, 0.0, 0.0
+    for k in range(150):
+        speed = min(v, speed + 5.0 * 0.002)
+        x += speed * 0.002
+        T[0, 3] = T0[0, 3] + x
+        c.set_flange_command(T, "cell")
+        w = c.step_physics(2)
+        if k == 60:
+            x60 = float(c.flange_pose_cell()[0, 3])
+        if k >= 60:  # cruising (for 0.18 s)
+            worst_f = max(worst_f, float(np.linalg.norm(w[:3] - weight[:3])))
+            worst_lag = max(worst_lag, abs(float(c.flange_pose_cell()[0, 3] - T[0, 3])))
+    return worst_f, worst_lag, (float(c.flange_pose_cell()[0, 3]) - x60) / (89 * 0.002)
+
+
+@pytest.mark.parametrize("mode", ["position", "spring"])
+def test_free_space_motion_at_arm_speeds_reads_only_the_payload_and_follows(mode):
+    """The gantry moves as fast as it is driven: Bullet's default joint speed clamp (100 cell
+    units/s = 0.1 m/s) once held it back, and the sensor read the drive pushing against the
+    clamp (-67 N in free space) while the flange fell behind."""
+    cfg = dataclasses.replace(STIFF if mode == "position" else SPRING, max_flange_speed_m_s=0.5,
+                              position_drive_speed_m_s=0.5)
+    c = ContactCell(tool_geometry=ONE_PEG, config=cfg)
+    try:
+        for v in (0.2, 0.25):
+            worst_f, worst_lag, _ = _cruise(c, v)
+            assert worst_f < 0.05, (v, worst_f)
+            assert worst_lag < 0.5e-3, (v, worst_lag)  # one physics step's travel, about
+    finally:
+        c.close()
+
+
+def test_the_position_drive_keeps_its_top_speed_without_a_phantom_force():
+    """'position' mode's motors drive no faster than position_drive_speed_m_s: commanded
+    faster, the flange falls behind at that speed, and the sensor reads the payload only."""
+    c = ContactCell(tool_geometry=ONE_PEG, config=STIFF)
+    try:
+        worst_f, worst_lag, speed = _cruise(c, 0.2)
+        assert worst_f < 0.05, worst_f
+        assert speed == pytest.approx(STIFF.position_drive_speed_m_s, rel=0.01)
+        assert worst_lag > 0.01  # behind the command
+    finally:
+        c.close()
+
+
 @pytest.mark.slow
 def test_aligned_within_clearance_inserts_without_force(cell):
     rng = np.random.default_rng(1)

@@ -142,3 +142,41 @@ def test_aligned_pegs_enter_the_holes_when_the_arm_drives_them(world):
     depths = w.hosted_contact_cell.peg_depths_m(TOOL)
     assert np.all(depths > 0.007), depths  # 8 mm commanded below the face
     assert np.linalg.norm(w._contact_wrench_ft[:3]) < 20.0
+
+
+def test_the_hosted_cell_follows_fast_arm_moves_and_adds_no_force_in_free_space(world):
+    """The cell's flange is where the arm's flange is at the arm's own speeds (it once lagged
+    behind a 0.2 m/s command rate limit and then jerked to a stop: 29 mm and a 42 N spike), and
+    in free space the cell contributes nothing: the arm's sensor already reads its payload's
+    inertia (the cell's reading minus its payload's weight added the cell payload's again)."""
+    from pdlor.geometry import Pose, rotation_angle_rad
+
+    w = world
+    arm = w.devices().arm
+    cell, kin = w.hosted_contact_cell, w.kinematics
+    home = np.asarray(w.config.q_home_rad)
+    T_up = kin.fk(home, "tool0")
+    T_up[:3, 3] += [0.25, 0.0, 0.10]  # up and sideways, clear of the tools
+    q_wrist = home.copy()
+    q_wrist[5] += 1.5  # the flange spinning at 3 rad/s (above the cell's 2 rad/s command limit)
+    moves = [lambda: arm.move_pose(Pose.from_matrix(T_up), 0.25, 1.2),
+             lambda: arm.move_joint(q_wrist, 3.0, 20.0)]
+    for start in moves:
+        w.reset()
+        if arm.lifecycle is not Lifecycle.ACTIVE:
+            arm.activate()
+        w.step(5)
+        start()
+        worst_pos = worst_rot = worst_f = 0.0
+        for _ in range(2000):
+            w.step(1)
+            T_arm, T_cell = kin.fk(w.joint_state()[0], "flange"), cell.flange_pose_b()
+            worst_pos = max(worst_pos, float(np.linalg.norm(T_cell[:3, 3] - T_arm[:3, 3])))
+            worst_rot = max(worst_rot, rotation_angle_rad(T_cell[:3, :3], T_arm[:3, :3]))
+            worst_f = max(worst_f, float(np.linalg.norm(w._contact_wrench_ft)))
+            if arm.motion_done:
+                break
+        assert arm.motion_done
+        assert worst_pos < 0.5e-3, worst_pos  # one physics step's travel at 0.25 m/s, about
+        assert worst_rot < 5e-3, worst_rot  # 3 rad/s: 3 mrad per step
+        assert worst_f < 0.02, worst_f
