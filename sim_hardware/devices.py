@@ -13,7 +13,8 @@ Arm motion model (one active "motion generator" at a time, evaluated once per ph
 * ``servo_joint(q)``: the drive target jumps to ``q`` (rate-limited to the joint speed limits)
   with a velocity feed-forward estimated from consecutive servo targets (like UR ``servoj``);
 * ``speed_joint(dq, a)``: the commanded velocity ramps to ``dq`` at ``a`` (leading joint), the
-  target integrates it;
+  target integrates it; a joint that would run into its position limit starts a protective
+  stop in time to stop at the limit;
 * ``move_joint(q, v, a)``: synchronised trapezoidal profile (the leading joint reaches ``v``/``a``);
 * ``move_pose(pose, v, a)``: straight line of the pose's frame in Cartesian space (trapezoidal
   in path length, slerp of orientation), IK waypoints computed up front (unreachable -> error);
@@ -86,6 +87,14 @@ class _Servo:
     braking-distance-limited correction under the joint speed limits and an acceleration limit,
     so a jump in the target never asks the joint motors for more than they can do.
 
+    The braking speed is that of the discrete drive: the largest speed ``v`` from which steps of
+    ``accel * dt`` less speed each stop within the gap ``e``, ``e >= dt * (v + (v - a dt) + ...)``
+    (the continuous ``sqrt(2 a e)`` overestimates it by about ``a dt / 2``: the drive came in
+    at 0.2 rad/s and stopped in one step, 15 times the limit). A step target is therefore met
+    at the acceleration limit, not above it. The one exception: a new target nearer than the
+    braking distance of the motion under way; the set-point stops at it rather than overshoot,
+    faster than the limit.
+
     Evaluated every physics step, so it is written in plain floats (6 joints: several times
     faster than small numpy arrays). Times are whole physics steps (``k``, the world's step
     count) times ``dt``: the same command stream gives the same drive bit for bit, however long
@@ -130,7 +139,8 @@ class _Servo:
         if since > self.ff_timeout:
             self.v_ff = [0.0] * 6
         lead = min(0.0, since - self.period)
-        a, blend, amax_dt = self.accel, self.blend_s, self.accel * dt
+        blend, amax_dt = self.blend_s, self.accel * dt
+        two_a, half_amax_dt, k_brake = 2.0 * self.accel, 0.5 * amax_dt, 8.0 / (amax_dt * dt)
         qd, vd = self.q_drive, self.v_drive
         q_out, v_out = [0.0] * 6, [0.0] * 6
         for i in range(6):
@@ -138,7 +148,13 @@ class _Servo:
             target = self.q_target[i] + vff * lead
             e = target - (qd[i] + vff * dt)  # gap left after the feed-forward step
             ae = abs(e)
-            corr = min(ae / blend, math.sqrt(2.0 * a * ae))
+            corr = ae / blend
+            if corr * (corr + amax_dt) > two_a * ae:  # not inside the braking curve's lower bound
+                # n whole braking steps fit (a dt^2 n (n + 1) / 2 <= |e|); the speed that brakes
+                # in n + 1 steps, the last one shorter, over exactly |e|
+                n = int(0.5 * (math.sqrt(1.0 + k_brake * ae) - 1.0))
+                vb = (ae / dt + half_amax_dt * n * (n + 1)) / (n + 1)
+                corr = vb if vb < corr else corr
             v_des = vff + (corr if e >= 0.0 else -corr)
             m = self.dq_max[i]
             v_des = m if v_des > m else (-m if v_des < -m else v_des)
@@ -148,7 +164,9 @@ class _Servo:
             step = v * dt
             e_now = target - qd[i]
             if vff == 0.0 and abs(step) > abs(e_now) and step * e_now > 0.0:
-                step, v = e_now, 0.0  # never step past a still target
+                # never step past a still target; the speed stays that of the step (0 only on
+                # the next one), as every other step's
+                step, v = e_now, e_now / dt
             q_out[i] = qd[i] + step
             v_out[i] = v
         self.q_drive, self.v_drive = q_out, v_out
@@ -167,20 +185,27 @@ class _Speed:
         self.v_target = v_target.copy()
         self.accel = accel
         self.stopping = stopping
+        self._next: tuple[float, np.ndarray, np.ndarray] | None = None
 
     @property
     def finished(self) -> bool:
         return self.stopping and not np.any(self.v)
 
-    def sample(self, k: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def next_state(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q, v) after the next step, without taking it (the joint-limit look-ahead; kept for
+        :meth:`sample`, which then takes it)."""
         dv = self.v_target - self.v
         m = float(np.max(np.abs(dv)))
         lim = self.accel * dt
-        if m <= lim:
-            self.v = self.v_target.copy()
-        else:
-            self.v = self.v + dv * (lim / m)
-        self.q = self.q + self.v * dt
+        v = self.v_target.copy() if m <= lim else self.v + dv * (lim / m)
+        self._next = (dt, self.q + v * dt, v)
+        return self._next[1], v
+
+    def sample(self, k: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._next is None or self._next[0] != dt:
+            self.next_state(dt)
+        _, self.q, self.v = self._next  # type: ignore[misc]
+        self._next = None
         return self.q, self.v
 
 
@@ -275,10 +300,15 @@ class SimArm(Arm):
         gen = self._gen
         if gen.kind == "hold" and self._q_cmd is gen.q:  # type: ignore[union-attr]
             return  # drive already holding this target
+        if isinstance(gen, _Speed) and self._stop_would_pass_a_limit(gen, dt_s):
+            # Only speed_joint (and a stop from it) can run into a limit: other targets are
+            # checked up front. Stop now, from the state before this step, which still fits.
+            self._enter_protective_stop("joint position limit reached", None)
+            gen = self._gen
         q, dq = gen.sample(k, dt_s)
         lo, hi = self._q_min_l, self._q_max_l
         if any(x < lo[i] or x > hi[i] for i, x in enumerate(q)):
-            # Only speed_joint can run into a limit (other targets are checked up front).
+            # A speed command that began too fast, too near a limit to stop before it.
             q = np.clip(np.asarray(q, dtype=np.float64), self._q_min, self._q_max)
             self._enter_protective_stop("joint position limit reached", q)
             return
@@ -293,6 +323,30 @@ class SimArm(Arm):
         else:
             self._q_cmd = q
         self.world._apply_drive(q, dq)
+
+    def _stop_would_pass_a_limit(self, gen: _Speed, dt: float) -> bool:
+        """Whether a protective stop begun after ``gen``'s next step would end past a joint
+        limit. Checked every step, it starts the stop at the last step from which the joints
+        still stop at (not past) their limits, at the protective-stop deceleration (noticing the
+        limit once crossed, the drive stopped in one step: thousands of rad/s^2 and a jolt in
+        the F/T reading).
+
+        The stop is :class:`_Speed`'s synchronised ramp: the fastest joint (speed ``m``) loses
+        ``a dt`` per step, every joint the same fraction of its speed, so joint i moves
+        ``v_i dt (N - (a dt / m) N (N + 1) / 2)`` further, ``N = ceil(m / (a dt)) - 1``."""
+        a_stop = self.world.config.protective_stop_decel_rad_s2
+        if gen.stopping and gen.accel >= a_stop:
+            return False  # stops no later than a protective stop would
+        q1, v1 = gen.next_state(dt)
+        v = v1.tolist()  # plain floats: this runs every physics step of a speed command
+        m = max(abs(x) for x in v)
+        if m == 0.0:
+            return False
+        lim = a_stop * dt
+        n = math.ceil(m / lim) - 1
+        f = dt * (n - lim / m * n * (n + 1) / 2)
+        lo, hi = self._q_min_l, self._q_max_l
+        return any(not lo[i] <= x + v[i] * f <= hi[i] for i, x in enumerate(q1.tolist()))
 
     # -------------------------------------------------------------- state
 
@@ -443,18 +497,17 @@ class SimArm(Arm):
             T1 = pose_b.matrix()
             L = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
             th = rotation_angle_rad(T0[:3, :3], T1[:3, :3])
-            Tl, _, _ = trapezoid_duration(L, v, a)
-            Tr, _, _ = trapezoid_duration(th, cfg.move_pose_rot_speed_rad_s, cfg.move_pose_rot_accel_rad_s2)
-            # One normalised path parameter s in [0, 1]; scale the trapezoid so both fit.
-            T = max(Tl, Tr)
-            if T <= 0.0:
+            if L <= 0.0 and th <= 0.0:
                 self._gen = _Hold(q0)
                 return
-            # Trapezoid on s with the same shape as the slower of the two.
-            if Tl >= Tr:
-                _, ta, _ = trapezoid_duration(L, v, a)
-            else:
-                _, ta, _ = trapezoid_duration(th, cfg.move_pose_rot_speed_rad_s, cfg.move_pose_rot_accel_rad_s2)
+            # One trapezoid on the normalised path parameter s in [0, 1] (position and angle
+            # both proportional to s), under the tighter of the linear and the angular caps in
+            # s units: neither the speed nor the angular rate exceeds its own cap. (The profile
+            # of the slower of the two, rescaled, took the other's speed up to twice its cap.)
+            inf = math.inf
+            v_s = min(v / L if L > 0.0 else inf, cfg.move_pose_rot_speed_rad_s / th if th > 0.0 else inf)
+            a_s = min(a / L if L > 0.0 else inf, cfg.move_pose_rot_accel_rad_s2 / th if th > 0.0 else inf)
+            T, ta, vp_s = trapezoid_duration(1.0, v_s, a_s)
             n = max(2, int(math.ceil(T / cfg.move_pose_waypoint_dt_s)))
             q0_r, q1_r = matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3])
             wps = [q0]
@@ -475,7 +528,6 @@ class SimArm(Arm):
                 qk = r.q_rad
             W = np.stack(wps)
             # Joint speed check at the trapezoid's peak path speed; stretch time if needed.
-            vp_s = 1.0 / (T - ta)  # peak ds/dt of a unit-length trapezoid with accel time ta
             joint_peak = np.max(np.abs(np.diff(W, axis=0)), axis=0) * n * vp_s
             stretch = float(np.max(joint_peak / self._dq_max))
             if stretch > 1.0:
