@@ -17,9 +17,11 @@ What is in the world
   ``flange_offset_m``) and the pegs (12.86 mm x 14.40 mm, paper Table 2);
 * a floor/platform at ``z = floor_height_m`` (base frame), a tool rack on it, and tool flanges
   with blind holes (13.00 mm x 18.60 mm) that match the peg pattern. Collision of the tool
-  flanges is coarse (a solid cylinder): millimetre contact is the job of a separate contact
-  model (:meth:`SimWorld.set_contact_model`), which then also disables the coarse
-  tool-vs-rack collisions so the two do not fight;
+  flanges is the rendered surface, holes included, as one concave triangle mesh; it is
+  coarse all the same (at metre scale Bullet's collision margins act as a 0.3-0.9 mm chamfer,
+  against a 0.07 mm clearance), so millimetre contact is the job of a separate contact model
+  (:meth:`SimWorld.set_contact_model`), which then also disables the coarse collisions of the
+  tool with the tool flanges so the two do not fight;
 * a camera fixed to the base at ``UR10Kinematics.T_base_camera`` (``camera_color_optical``:
   x right, y down, z forward), rendered on request with ``ER_TINY_RENDERER``.
 
