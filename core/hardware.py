@@ -140,16 +140,24 @@ class PolledForceTorque(ForceTorqueSensor):
     def _on_activate(self) -> None:
         self.inner.activate()
         # Seed the first sample (read() then has one at once); a single late answer at start-up
-        # is retried for up to startup_timeout_s like the poller would.
+        # is retried for up to startup_timeout_s like the poller would. A failure leaves both
+        # inactive, so activate() may be tried again (the inner driver stayed active).
         deadline = self._clock() + self.startup_timeout_s
-        while True:
+        try:
+            while True:
+                try:
+                    self._latest = (self.inner.read(), self._clock())
+                    break
+                except DeviceTimeoutError:
+                    self.timeouts += 1
+                    if self._clock() > deadline:
+                        raise
+        except BaseException:
             try:
-                self._latest = (self.inner.read(), self._clock())
-                break
-            except DeviceTimeoutError:
-                self.timeouts += 1
-                if self._clock() > deadline:
-                    raise
+                self.inner.deactivate()
+            except Exception as e:  # noqa: BLE001 - the first error is the one to report
+                log.debug("%s: deactivate after a failed activate: %s", self.name, e)
+            raise
         self._error = None
         self._stop.clear()
         self._thread = threading.Thread(target=self._poll, name=f"{self.name}-poll", daemon=True)

@@ -104,3 +104,24 @@ def test_hardware_table_validates_and_real_builds_without_connecting() -> None:
         assert hw.devices.arm.lifecycle.value == "unconfigured"
     finally:
         hw.close()
+
+
+def test_a_failed_first_sample_leaves_the_polled_sensor_ready_to_activate_again() -> None:
+    """The inner driver stayed ACTIVE while the wrapper was INACTIVE: the retry of
+    activate() was refused ("cannot activate while active"), and so was deactivate()."""
+    from pdlor.drivers.base import Lifecycle
+    from pdlor.drivers.fake import FakeForceTorque
+    from pdlor.errors import NotConnectedError
+
+    inner = FakeForceTorque()
+    ft = PolledForceTorque(inner, rate_hz=500.0, max_stale_s=0.05, startup_timeout_s=0.05)
+    ft.configure()
+    inner.disconnect()  # not answering at activation (cable, power)
+    with pytest.raises(NotConnectedError):
+        ft.activate()
+    assert ft.lifecycle is Lifecycle.INACTIVE and inner.lifecycle is Lifecycle.INACTIVE
+    inner.reconnect()
+    ft.activate()
+    assert ft.lifecycle is Lifecycle.ACTIVE and np.all(np.isfinite(ft.read().as_array()))
+    ft.deactivate()
+    ft.shutdown()
