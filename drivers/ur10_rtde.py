@@ -44,6 +44,7 @@ from pdlor.drivers.base import (
     Arm,
     ArmLimits,
     ArmState,
+    Lifecycle,
     RobotMode,
     SafetyMode,
     check_positive,
@@ -109,6 +110,8 @@ class Ur10RtdeConfig:
             raise ConfigError(f"servo_gain must be in [100, 2000], got {self.servo_gain}")
         if len(self.tcp_offset) != 6 or not all(math.isfinite(v) for v in self.tcp_offset):
             raise ConfigError(f"tcp_offset must be 6 finite numbers, got {self.tcp_offset}")
+        if math.dist(self.tcp_offset[:3], (0.0, 0.0, 0.0)) > 1.0:
+            raise ConfigError(f"tcp_offset: the TCP must lie within 1 m of tool0, got {self.tcp_offset[:3]} m")
         w = self.watchdog_min_frequency_hz
         if not (math.isfinite(w) and (w == 0.0 or 0.0 < w <= self.frequency_hz)):
             raise ConfigError(f"watchdog_min_frequency_hz must be 0 (off) or in (0, frequency_hz = "
@@ -211,7 +214,16 @@ class Ur10RtdeArm(Arm):
             raise NotConnectedError(f"{self.name}: cannot start RTDE control on {cfg.host}: {e}") from e
         self._ctl = ctl
         if not self._call(ctl.setTcp, list(cfg.tcp_offset)):
-            self._fail("setTcp")
+            try:
+                self._fail("setTcp")
+            finally:
+                # Not active: release the control link (it holds the controller's input
+                # registers: the next activate was refused with "registers already in use").
+                self._ctl = None
+                try:
+                    ctl.disconnect()
+                except RuntimeError:
+                    pass
         self._watchdog_armed = False  # armed by the first read or command (the loop may start later)
 
     def _feed_watchdog(self) -> None:
@@ -282,6 +294,7 @@ class Ur10RtdeArm(Arm):
             tcp_pose_b=pose,
             robot_mode=_robot_mode(rx.getRobotMode()),
             safety_mode=_safety_mode(rx.getSafetyMode()),
+            target_q_rad=np.asarray(rx.getTargetQ(), dtype=np.float64),  # what the drives hold (UR target_q)
         )
 
     def read_tcp_wrench_b(self) -> np.ndarray:
@@ -411,11 +424,22 @@ class Ur10RtdeArm(Arm):
             raise SafetyStop(f"{self.name}: the controller did not take the protective stop ({reason})")
 
     def reset_protective_stop(self) -> None:
-        """The daemon's reset: :meth:`recover` when the controller is protective-stopped,
-        nothing otherwise. Blocks for up to about 6 s (dashboard round trip, new control
-        script), so the daemon calls it off its control thread."""
+        """The daemon's reset: :meth:`recover` when the controller is protective-stopped; a new
+        control script when the controller stopped ours without a protective stop (its RTDE
+        watchdog, after the driver went quiet for longer than it allows); nothing otherwise.
+        Blocks for up to about 6 s (dashboard round trip, new control script), so the daemon
+        calls it off its control thread."""
         if self._receiver().isProtectiveStopped():
             self.recover()
+            return
+        ctl = self._ctl
+        if self.lifecycle is Lifecycle.ACTIVE and ctl is not None and ctl.isConnected() \
+                and not ctl.isProgramRunning():
+            self._recovering = True
+            try:
+                self._restart_script()
+            finally:
+                self._recovering = False
 
     def recover(self) -> None:
         """After a protective stop: unlock it through the dashboard and restart the control
@@ -445,6 +469,11 @@ class Ur10RtdeArm(Arm):
         while self._receiver().isProtectiveStopped() and time.monotonic() < t_end:
             time.sleep(0.005)
         self._check_safety("recover")
+        self._restart_script()
+
+    def _restart_script(self) -> None:
+        """Send the control script again unless it runs, then the TCP; the watchdog is armed
+        again by the next read."""
         ctl = self._ctl
         if ctl is None or not ctl.isConnected():
             raise NotConnectedError(f"{self.name}: RTDE control connection lost")

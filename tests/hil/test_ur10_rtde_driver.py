@@ -213,12 +213,49 @@ def test_a_driver_that_goes_quiet_stops_the_arm_through_the_controllers_watchdog
             assert not arm._ctl.isProgramRunning()
             with pytest.raises(NotConnectedError, match="not running"):
                 arm.servo_joint(Q_HOME)
+            # The daemon's reset brings the script back (it did nothing: no protective stop,
+            # so every later command failed until the daemon was restarted)
+            arm.reset_protective_stop()
+            assert arm._ctl.isProgramRunning()
+            reading_for(arm, 0.2)  # re-arms the watchdog
+            arm.move_joint(Q_HOME, 1.0, 2.0)
+            wait_still(arm)
         else:
             assert abs(dq5 - 0.2) < 0.02
             arm.stop(4.0)
             wait_still(arm)
     finally:
         watcher.disconnect()
+        arm.shutdown()
+
+
+def test_the_state_carries_the_controllers_target_q(arm: Ur10RtdeArm) -> None:
+    """target_q_rad was never filled: the pipeline's restart after a protective stop fell back
+    to the measured, load-sagged joints on the real UR."""
+    arm.activate()
+    st = arm.read()
+    assert st.target_q_rad is not None and st.target_q_rad.shape == (6,)
+    assert np.max(np.abs(st.target_q_rad - st.q_rad)) < 0.01
+    arm.deactivate()
+
+
+def test_a_failed_activate_releases_the_control_link(sim) -> None:
+    """setTcp refused: the driver stayed INACTIVE holding a live control link (and its input
+    registers), and the next activate was refused ("registers already in use")."""
+    import dataclasses
+
+    _, host = sim
+    cfg = Ur10RtdeConfig(host=host)
+    arm = Ur10RtdeArm(dataclasses.replace(cfg))
+    object.__setattr__(arm.config, "tcp_offset", (12.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # past the config's check
+    try:
+        with pytest.raises(NotConnectedError, match="setTcp"):
+            arm.activate()
+        assert arm._ctl is None  # noqa: SLF001
+        object.__setattr__(arm.config, "tcp_offset", (0.0, 0.0, 0.1, 0.0, 0.0, 0.0))
+        arm.activate()
+        assert arm.read().robot_mode == RobotMode.RUNNING
+    finally:
         arm.shutdown()
 
 
