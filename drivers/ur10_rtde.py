@@ -53,6 +53,7 @@ from pdlor.drivers.base import (
 from pdlor.errors import (
     ConfigError,
     DeviceNotAvailableError,
+    DeviceTimeoutError,
     LimitViolation,
     NotConnectedError,
     SafetyStop,
@@ -98,6 +99,11 @@ class Ur10RtdeConfig:
     hung, the link broke), the controller stops the control script and the arm. Without it a UR
     keeps executing the last command, a speedJ included. Every command feeds it, and so does
     every :meth:`Ur10RtdeArm.read` (the control loop reads each tick). 0 disables it."""
+    max_stale_s: float = 0.1
+    """:meth:`Ur10RtdeArm.read` raises DeviceTimeoutError once the controller's timestamp has
+    not advanced for this long (a stalled controller or link; ur_rtde itself notices only
+    after 2.5 s, and served the frozen state meanwhile). 0 disables it. On a shared machine
+    that stalls (the HIL configs), allow more."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.frequency_hz <= 500.0:
@@ -112,6 +118,10 @@ class Ur10RtdeConfig:
             raise ConfigError(f"tcp_offset must be 6 finite numbers, got {self.tcp_offset}")
         if math.dist(self.tcp_offset[:3], (0.0, 0.0, 0.0)) > 1.0:
             raise ConfigError(f"tcp_offset: the TCP must lie within 1 m of tool0, got {self.tcp_offset[:3]} m")
+        st = self.max_stale_s
+        if not (math.isfinite(st) and (st == 0.0 or st >= 2.0 / self.frequency_hz)):
+            raise ConfigError(f"max_stale_s must be 0 (off) or at least two RTDE periods "
+                              f"({2.0 / self.frequency_hz:g} s), got {st}")
         w = self.watchdog_min_frequency_hz
         if not (math.isfinite(w) and (w == 0.0 or 0.0 < w <= self.frequency_hz)):
             raise ConfigError(f"watchdog_min_frequency_hz must be 0 (off) or in (0, frequency_hz = "
@@ -169,6 +179,7 @@ class Ur10RtdeArm(Arm):
         self._kick_every_s = (0.25 / self.config.watchdog_min_frequency_hz
                               if self.config.watchdog_min_frequency_hz > 0.0 else math.inf)
         self._last_kick = -math.inf
+        self._last_stamp: tuple[float, float] | None = None  # (controller timestamp, monotonic when it changed)
         self._recovering = False
         self._watchdog_armed = False
         self.watchdog_kicks = 0
@@ -198,6 +209,7 @@ class Ur10RtdeArm(Arm):
             rx.disconnect()
             raise NotConnectedError(f"{self.name}: RTDE connection to {cfg.host} closed during setup")
         self._rx = rx
+        self._last_stamp = None
 
     def _on_activate(self) -> None:
         _, rtde_control = self._modules()
@@ -284,11 +296,13 @@ class Ur10RtdeArm(Arm):
         """Latest state from the RTDE stream; ``tcp_pose_b`` is ``T_base_tool0``."""
         self._require_readable()
         rx = self._receiver()
+        stamp = float(rx.getTimestamp())
+        self._check_fresh(stamp)
         self._feed_watchdog()
         T_tcp = _pose_matrix(rx.getActualTCPPose())
         pose = Pose.from_matrix(T_tcp @ self._T_tcp_tool0, "base", "tool0")
         return ArmState(
-            stamp_s=float(rx.getTimestamp()),
+            stamp_s=stamp,
             q_rad=np.asarray(rx.getActualQ(), dtype=np.float64),
             dq_rad_s=np.asarray(rx.getActualQd(), dtype=np.float64),
             tcp_pose_b=pose,
@@ -296,6 +310,17 @@ class Ur10RtdeArm(Arm):
             safety_mode=_safety_mode(rx.getSafetyMode()),
             target_q_rad=np.asarray(rx.getTargetQ(), dtype=np.float64),  # what the drives hold (UR target_q)
         )
+
+    def _check_fresh(self, stamp: float) -> None:
+        now = time.monotonic()
+        last = self._last_stamp
+        if last is None or stamp != last[0]:
+            self._last_stamp = (stamp, now)
+            return
+        limit = self.config.max_stale_s
+        if limit > 0.0 and now - last[1] > limit:
+            raise DeviceTimeoutError(f"{self.name}: no new RTDE state from {self.config.host} for "
+                                     f"{now - last[1]:.3f} s (max_stale_s {limit:g}): controller or link stalled")
 
     def read_tcp_wrench_b(self) -> np.ndarray:
         """``actual_TCP_force``: external wrench at the TCP, base axes, ``[N, N, N, Nm, Nm, Nm]``."""

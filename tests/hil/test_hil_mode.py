@@ -51,6 +51,8 @@ ft_max_stale_s = 0.5
 # Same reason: the UR watchdog's 100 ms default would stop the control script on such a stall
 # (and did, once in a full run); on a real cell keep the default (10 Hz).
 watchdog_min_frequency_hz = 2.0
+# and half a second without a new RTDE state before a read is a timeout (0.1 s default)
+max_stale_s = 0.5
 
 [hardware.hil]
 sim_id = "{SIM_ID}"

@@ -59,7 +59,7 @@ def sim():  # noqa: ANN201
 @pytest.fixture
 def arm(sim):  # noqa: ANN001, ANN201
     _, host = sim
-    a = Ur10RtdeArm(Ur10RtdeConfig(host=host))
+    a = Ur10RtdeArm(Ur10RtdeConfig(host=host, max_stale_s=0.5))  # this VM stalls: as the HIL configs
     yield a
     a.shutdown()
 
@@ -197,7 +197,7 @@ def test_a_driver_that_goes_quiet_stops_the_arm_through_the_controllers_watchdog
     import rtde_receive
 
     _, host = sim
-    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host, watchdog_min_frequency_hz=watchdog_hz))
+    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host, watchdog_min_frequency_hz=watchdog_hz, max_stale_s=0.5))
     watcher = rtde_receive.RTDEReceiveInterface(host, 100.0)
     try:
         arm.activate()
@@ -245,7 +245,7 @@ def test_a_failed_activate_releases_the_control_link(sim) -> None:
     import dataclasses
 
     _, host = sim
-    cfg = Ur10RtdeConfig(host=host)
+    cfg = Ur10RtdeConfig(host=host, max_stale_s=0.5)
     arm = Ur10RtdeArm(dataclasses.replace(cfg))
     object.__setattr__(arm.config, "tcp_offset", (12.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # past the config's check
     try:
@@ -259,9 +259,46 @@ def test_a_failed_activate_releases_the_control_link(sim) -> None:
         arm.shutdown()
 
 
+def test_a_stalled_controller_is_a_timeout_not_a_frozen_state() -> None:
+    """ur_rtde notices a silent controller after 2.5 s, and its getters return the last state
+    meanwhile: the control loop acted on a frozen arm for 2.5 s. read() now raises
+    DeviceTimeoutError after max_stale_s, and reads again once the state moves."""
+    from pdlor.errors import DeviceTimeoutError
+
+    p, host = start_sim()
+    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host, max_stale_s=0.1))
+    try:
+        arm.configure()  # the receive link alone: reads work from INACTIVE
+        reading_for(arm, 0.2)
+        os.kill(p.pid, signal.SIGSTOP)  # the controller stalls (or the link)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeoutError, match="no new RTDE state"):
+            while time.monotonic() - t0 < 2.0:
+                arm.read()
+                time.sleep(0.005)
+        assert time.monotonic() - t0 < 1.0
+        os.kill(p.pid, signal.SIGCONT)
+        t1 = time.monotonic()
+        while True:
+            try:
+                st = arm.read()
+                break
+            except DeviceTimeoutError:
+                assert time.monotonic() - t1 < 2.0, "reads did not come back"
+                time.sleep(0.01)
+        assert st.robot_mode is not None
+    finally:
+        os.kill(p.pid, signal.SIGCONT)
+        arm.shutdown()
+        stop_sim(p)
+
+
 def test_watchdog_setting_is_checked() -> None:
     from pdlor.errors import ConfigError
 
     for bad in (-1.0, float("nan"), 600.0):
         with pytest.raises(ConfigError, match="watchdog_min_frequency_hz"):
             Ur10RtdeConfig(watchdog_min_frequency_hz=bad)
+    for bad in (-1.0, float("nan"), 0.001):
+        with pytest.raises(ConfigError, match="max_stale_s"):
+            Ur10RtdeConfig(max_stale_s=bad)
