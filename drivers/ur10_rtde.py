@@ -449,11 +449,14 @@ class Ur10RtdeArm(Arm):
             raise SafetyStop(f"{self.name}: the controller did not take the protective stop ({reason})")
 
     def reset_protective_stop(self) -> None:
-        """The daemon's reset: :meth:`recover` when the controller is protective-stopped; a new
+        """The daemon's reset: first a new RTDE link if the old one is gone (the controller
+        restarted); then :meth:`recover` when the controller is protective-stopped; a new
         control script when the controller stopped ours without a protective stop (its RTDE
         watchdog, after the driver went quiet for longer than it allows); nothing otherwise.
         Blocks for up to about 6 s (dashboard round trip, new control script), so the daemon
         calls it off its control thread."""
+        if self._rx is None or not self._rx.isConnected():
+            self._reconnect()
         if self._receiver().isProtectiveStopped():
             self.recover()
             return
@@ -465,6 +468,24 @@ class Ur10RtdeArm(Arm):
                 self._restart_script()
             finally:
                 self._recovering = False
+
+    def _reconnect(self) -> None:
+        """The RTDE link is gone (the controller restarted, a cable): ur_rtde does not reconnect
+        by itself, so both interfaces are built anew, as configure() and (when active)
+        activate() build them. Raises NotConnectedError while the controller is unreachable."""
+        if self.lifecycle not in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
+            raise NotConnectedError(f"{self.name}: RTDE connection to {self.config.host} lost")
+        for old in (self._ctl, self._rx):
+            if old is not None:
+                try:
+                    old.disconnect()
+                except RuntimeError:
+                    pass
+        self._ctl = self._rx = None
+        self._on_configure()
+        log.info("%s: RTDE connection to %s restored", self.name, self.config.host)
+        if self.lifecycle is Lifecycle.ACTIVE:
+            self._on_activate()
 
     def recover(self) -> None:
         """After a protective stop: unlock it through the dashboard and restart the control

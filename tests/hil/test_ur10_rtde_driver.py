@@ -293,6 +293,43 @@ def test_a_stalled_controller_is_a_timeout_not_a_frozen_state() -> None:
         stop_sim(p)
 
 
+def test_the_reset_reconnects_to_a_restarted_controller() -> None:
+    """The controller dies and comes back: ur_rtde does not reconnect by itself, and the
+    driver kept its dead interfaces (a daemon had to be restarted). The daemon's reset
+    (reset_protective_stop) now builds them anew; while the controller is still gone it says
+    so."""
+    p, host = start_sim()
+    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host, max_stale_s=0.5))
+    try:
+        arm.activate()
+        reading_for(arm, 0.2)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(5)
+        t0 = time.monotonic()
+        with pytest.raises(NotConnectedError):
+            while time.monotonic() - t0 < 5.0:
+                arm.read()
+                time.sleep(0.01)
+        with pytest.raises(NotConnectedError):
+            arm.reset_protective_stop()  # nothing there yet
+        p2 = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host,
+                               "--unlock-delay-s", "0.3"], stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert p2.stdout is not None and p2.stdout.readline().startswith("pdlor sim ur10: URControl")
+            arm.reset_protective_stop()
+            assert arm.read().robot_mode == RobotMode.RUNNING
+            arm.move_joint(Q_HOME, 1.0, 2.0)
+            wait_still(arm)
+            assert np.allclose(arm.read().q_rad, Q_HOME, atol=2e-3)
+        finally:
+            arm.shutdown()
+            stop_sim(p2)
+    finally:
+        arm.shutdown()
+        stop_sim(p)
+
+
 def test_watchdog_setting_is_checked() -> None:
     from pdlor.errors import ConfigError
 
