@@ -495,6 +495,24 @@ class Daemon:
         self._next_render_sim_t = 0.0
 
     # ------------------------------------------------------------------ set-up
+    def _sim_payload(self, pcfg: PipelineConfig | None) -> PipelineConfig | None:
+        """Simulated hardware: a pipeline configured without a payload compensates the
+        simulated tool's (the F/T carries 0.425 kg; uncompensated, tilting the tool read as up
+        to 8 N of external force, which the admittance followed and the force limit counted).
+        A payload set in the config is kept."""
+        if self.cfg.hardware != "sim":
+            return pcfg
+        from pdlor.sim_hardware.world import SimWorldConfig, world_payload_ft
+
+        pcfg = pcfg or PipelineConfig()
+        w = pcfg.wrench
+        if w.payload_mass_kg != 0.0:
+            return pcfg
+        mass, com = world_payload_ft(self._sim_cfg or SimWorldConfig())
+        log.info("pipeline payload from the simulated tool: %.3f kg, centre of mass %s m in ft_sensor",
+                 mass, [round(v, 4) for v in com])
+        return dataclasses.replace(pcfg, wrench=dataclasses.replace(w, payload_mass_kg=mass, payload_com_ft_m=com))
+
     def open(self) -> None:
         c = self.cfg
         self._reserve_loop_cpu()  # first: every thread and child made from here on avoids it
@@ -510,7 +528,7 @@ class Daemon:
             self._sink = ZenohSink(self._session, self.keys)
             lcfg = LoopConfig(rate_hz=c.rate_hz, safety_status_rate_hz=c.safety_status_rate_hz,
                               zero_ft_on_start=c.zero_ft_on_start, lockstep=self.lockstep)
-            self.loop = ControlLoop(self._hw, self._sink, lcfg, self._pipeline_cfg)
+            self.loop = ControlLoop(self._hw, self._sink, lcfg, self._sim_payload(self._pipeline_cfg))
             self.loop.start()
             s = self._session
             k = self.keys

@@ -258,6 +258,22 @@ _TINY_RENDERER_PIXEL_OFFSET = (0.0, 1.0)
 """(x, y) pixel offset between pinhole coordinates and PyBullet's tiny renderer raster."""
 
 
+def world_payload_ft(cfg: SimWorldConfig) -> tuple[float, tuple[float, float, float]]:
+    """Mass (kg) and centre of mass in the ``ft_sensor`` frame (m) of everything the simulated
+    F/T sensor carries (the sensor's outer half, the end flange, the pegs), from the same
+    numbers the tool's URDF is generated from: the payload a pipeline compensates on this
+    world (``[pipeline.wrench]``; the daemon fills it in for ``--hardware sim``)."""
+    g = cfg.tool_geometry
+    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
+    d = g.flange_offset_m - g.ft_offset_m  # sensor -> flange face
+    parts = [(cfg.ft_body_mass_kg, (0.0, 0.0, g.ft_offset_m / 2.0)),
+             (cfg.flange_mass_kg, (0.0, 0.0, d - flange_h / 2.0))]
+    parts += [(cfg.peg_mass_kg, (x, y, d + g.peg_length_m / 2.0)) for x, y in g.peg_positions_m]
+    m = sum(p[0] for p in parts)
+    com = tuple(float(sum(p[0] * p[1][i] for p in parts) / m) for i in range(3))
+    return float(m), com  # type: ignore[return-value]
+
+
 def rpy_matrix(xyz: Vec3, rpy: Vec3) -> np.ndarray:
     """4x4 from xyz and roll-pitch-yaw (URDF convention, R = Rz(y) Ry(p) Rx(r))."""
     T = np.eye(4)

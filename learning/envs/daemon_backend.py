@@ -49,7 +49,7 @@ Differences from the in-process backend (the two are not bit-identical):
   directly. The arm lags its command by a few ms.
 * The wrench in the observation is the daemon's F/T reading (``WRENCH.wrench_ft``, the world's
   sensor: PyBullet's joint reaction of the arm's 0.425 kg tool + the cell's contact wrench) minus
-  the tool's weight at the measured orientation (:func:`world_payload_ft`); in process it is the
+  the tool's weight at the measured orientation (:func:`~pdlor.sim_hardware.world.world_payload_ft`); in process it is the
   cell's reading minus the cell payload's weight. (Not ``wrench_ctrl``: in a step reply that is
   the pipeline's input of the last tick, one tick older than ``wrench_ft`` and the arm state.)
 * The flange pose (observation, peg depths, success) is forward kinematics of the daemon's
@@ -139,21 +139,6 @@ def _toml(tables: dict[str, dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-def world_payload_ft(sim_cfg: Any) -> tuple[float, tuple[float, float, float]]:
-    """Mass (kg) and centre of mass in the ``ft_sensor`` frame (m) of everything the simulated
-    F/T sensor of :class:`~pdlor.sim_hardware.world.SimWorld` carries (the sensor's outer half,
-    the end flange, the pegs), from the same numbers its URDF is generated from."""
-    g = sim_cfg.tool_geometry
-    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
-    d = g.flange_offset_m - g.ft_offset_m  # sensor -> flange face
-    parts = [(sim_cfg.ft_body_mass_kg, (0.0, 0.0, g.ft_offset_m / 2.0)),
-             (sim_cfg.flange_mass_kg, (0.0, 0.0, d - flange_h / 2.0))]
-    parts += [(sim_cfg.peg_mass_kg, (x, y, d + g.peg_length_m / 2.0)) for x, y in g.peg_positions_m]
-    m = sum(p[0] for p in parts)
-    com = tuple(float(sum(p[0] * p[1][i] for p in parts) / m) for i in range(3))
-    return float(m), com  # type: ignore[return-value]
-
-
 def daemon_sim_config(cfg: ToolAssemblyConfig) -> Any:
     """The :class:`~pdlor.sim_hardware.world.SimWorldConfig` of a daemon for this task: the
     contact cell hosted with the task's physics and hole geometry, the task's tools on the rack
@@ -194,6 +179,8 @@ def daemon_config_toml(cfg: ToolAssemblyConfig, robot_id: str = "ur10",
     the README (Assembly tasks, Backends) for what 1, 10 and 100 do."""
     if not (arm_limits_scale >= 1.0 and np.isfinite(arm_limits_scale)):
         raise ConfigError(f"arm_limits_scale must be >= 1, got {arm_limits_scale!r}")
+    from pdlor.sim_hardware.world import world_payload_ft
+
     sim = daemon_sim_config(cfg)
     mass, com = world_payload_ft(sim)
     adm = {f.name: getattr(cfg.admittance, f.name) for f in dataclasses.fields(cfg.admittance)}
@@ -282,6 +269,7 @@ class DaemonBackend(EpisodeTask):
                 raise NotConnectedError(f"{e}; daemon log:\n{tail}") from e
             raise
         from pdlor.control.wrench import WrenchProcessor, WrenchProcessorConfig
+        from pdlor.sim_hardware.world import world_payload_ft
 
         mass, com = world_payload_ft(daemon_sim_config(cfg))
         self._wp = WrenchProcessor(WrenchProcessorConfig(payload_mass_kg=mass, payload_com_ft_m=com))
@@ -450,4 +438,4 @@ class DaemonBackend(EpisodeTask):
             self.close()
 
 
-__all__ = ["DaemonBackend", "daemon_config_toml", "daemon_sim_config", "world_payload_ft"]
+__all__ = ["DaemonBackend", "daemon_config_toml", "daemon_sim_config"]

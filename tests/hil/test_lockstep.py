@@ -393,3 +393,20 @@ def test_sigterm_during_a_long_step_stops_the_daemon_at_once(daemon_factory) -> 
     assert took < 15.0, f"exit took {took:.1f} s"
     assert errors and "daemon shutting down: stepped" in str(errors[0]), errors
     assert "cut short" in d.log()
+
+
+def test_the_sim_daemon_compensates_the_simulated_tools_weight(daemon_factory) -> None:
+    """Its pipeline had no payload: tilting the tool by 1.2 rad read as 4.7 N of external
+    force in the compensated wrench (which the admittance follows and the force limit counts)."""
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--no-camera", robot_id="ls_payload")
+    with d.client() as c:
+        r = c.step(1)
+        q0 = r.arm.q_rad.copy()
+        for tilt in (0.0, 1.2, -0.8):
+            r = c.step(1, m.MoveJoint(q0 + np.array([0.0, 0.0, 0.0, 0.0, tilt, 0.0]), 1.0, 3.0))
+            r = c.step(1500)
+            assert abs(r.arm.q_rad[4] - (q0[4] + tilt)) < 2e-3
+            f = np.linalg.norm(r.wrench.wrench_ctrl[:3])
+            assert f < 0.3, f"tilt {tilt} rad: {f:.2f} N of phantom external force"
+            assert np.linalg.norm(r.wrench.wrench_ft[:3]) > 3.0  # the sensor itself reads the tool's weight
+    assert "pipeline payload from the simulated tool: 0.425 kg" in d.log()

@@ -160,7 +160,8 @@ def test_daemon_config_is_a_valid_daemon_file_whose_payload_model_matches_the_wo
     """The generated daemon config loads with the daemon's own loader; the payload it gives the
     wrench processing is what the world's F/T sensor really carries (static reading, any pose)."""
     from pdlor.daemon import load_config
-    from pdlor.learning.envs.daemon_backend import daemon_config_toml, world_payload_ft
+    from pdlor.learning.envs.daemon_backend import daemon_config_toml
+    from pdlor.sim_hardware.world import world_payload_ft
     from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld
 
     cfg = ToolAssemblyConfig(task=task)
