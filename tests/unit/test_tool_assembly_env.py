@@ -161,8 +161,7 @@ def test_daemon_config_is_a_valid_daemon_file_whose_payload_model_matches_the_wo
     wrench processing is what the world's F/T sensor really carries (static reading, any pose)."""
     from pdlor.daemon import load_config
     from pdlor.learning.envs.daemon_backend import daemon_config_toml
-    from pdlor.sim_hardware.world import world_payload_ft
-    from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld
+    from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld, world_payload_ft
 
     cfg = ToolAssemblyConfig(task=task)
     path = tmp_path / "d.toml"
