@@ -123,6 +123,7 @@ class RobotClient:
         self._camera_subscribed = False
         self._frames: dict[int, dict[int, m.ImageMsg]] = {}
         self._latest_frame: RgbdFrame | None = None
+        self._render_stamp: float | None = None  # stamp of the latest step(render=True)
         self._intr: CameraIntrinsics | None = None
         self._frame_cond = threading.Condition(self._lock)
         self._querier: Any = None
@@ -469,16 +470,23 @@ class RobotClient:
     def camera_frame(self, timeout_s: float = 5.0, newer_than: int | None = None) -> RgbdFrame:
         """The latest colour + depth pair (same capture), waiting up to ``timeout_s`` for one
         (newer than sequence ``newer_than`` if given). The first call subscribes to the camera
-        keys; in lockstep ask for frames with ``step(..., render=True)``."""
+        keys; in lockstep ask for frames with ``step(..., render=True)``: after one, this
+        returns no frame older than that step (the frame comes after the step's reply; it used
+        to return the previous step's)."""
         self.subscribe_camera()
         deadline = time.monotonic() + _timeout(timeout_s)
+        want = self._render_stamp
         with self._frame_cond:
-            while self._latest_frame is None or (newer_than is not None and self._latest_frame.sequence <= newer_than):
+            while (f := self._latest_frame) is None or (newer_than is not None and f.sequence <= newer_than) \
+                    or (want is not None and f.stamp_s < want):
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise DeviceTimeoutError(f"no camera frame from {self.robot_id!r} within {timeout_s:g} s")
+                    why = "" if want is None else (
+                        f" of the step at {want:g} s (a frame asked for right after the camera was first "
+                        "subscribed may be lost: call subscribe_camera() first)")
+                    raise DeviceTimeoutError(f"no camera frame{why} from {self.robot_id!r} within {timeout_s:g} s")
                 self._frame_cond.wait(left)
-            return self._latest_frame
+            return f
 
     # ------------------------------------------------------------------ commands
     def _next_seq(self) -> int:
@@ -647,6 +655,8 @@ class RobotClient:
             raise LimitViolation(f"step: command must be a pdlor message, got {type(command).__name__}")
         if timeout_s is not None:
             timeout_s = _timeout(timeout_s)
+        if render:
+            self.subscribe_camera()  # before the request: the frame is published with the reply
         if command is not None:
             command = dataclasses.replace(command, seq=self._next_seq())
         req = m.StepRequest(int(n_ticks), command, time.monotonic(), self._next_seq(),
@@ -667,6 +677,8 @@ class RobotClient:
             assert isinstance(msg, m.StepReply)
             with self._lock:
                 self._safety = msg.safety
+            if render:
+                self._render_stamp = msg.arm.stamp_s
             return msg
         raise DeviceTimeoutError(f"step: no reply from {self.robot_id!r}"
                                  f"{'' if self._alive else ' (daemon gone)'}")

@@ -1173,7 +1173,10 @@ class Daemon:
                                         f"daemon shutting down: stepped {i} of {req.n_ticks} ticks").encode()
                 loop.tick(feed_watchdog=True, publish=every or i == last)
                 if cadence and hw.clock.now_s() >= self._next_render_sim_t:
-                    self._next_render_sim_t = hw.clock.now_s() + 1.0 / self.cfg.camera_rate_hz
+                    # the next frame one period after this one was due (not after now: frames
+                    # came every 34 ms, 29.4 Hz, at 30 Hz on 2 ms ticks)
+                    self._next_render_sim_t = max(self._next_render_sim_t + 1.0 / self.cfg.camera_rate_hz,
+                                                  hw.clock.now_s() - 1.0 / self.cfg.camera_rate_hz)
                     self._render_and_publish(cam)
             self._served_ticks = (req.n_ticks, time.monotonic() - t0)
             if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:

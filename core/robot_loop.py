@@ -608,6 +608,7 @@ class ControlLoop:
         self._device_fault = ""
         self._reset_requested = None
         self._watchdog_expired = False  # the reset disarms it: no "cleared" event to come
+        self._last_out = None  # its wrench_ctrl was the last episode's (the reply carried it)
         self._read_devices(now)
         st = self._last_state
         if st is None:
@@ -819,7 +820,9 @@ class ControlLoop:
                                      "ft_sensor", self._ctrl_frame, stamp, self._next("wrench"),
                                      self._ctrl_flags))
 
-    def arm_state_msg(self, st: ArmState | None, stamp_s: float) -> m.ArmStateMsg:
+    def arm_state_msg(self, st: ArmState | None, stamp_s: float, seq: int | None = None) -> m.ArmStateMsg:
+        """The arm state message of ``st``; ``seq``: its sequence number (None: the stream's
+        next, which this call takes)."""
         status = self._status_bits()
         if st is None:
             q = dq = np.zeros(6)
@@ -833,14 +836,14 @@ class ControlLoop:
                 status |= m.STATUS_MOVING
         return m.ArmStateMsg(_finite_or_zero(q), _finite_or_zero(dq), tcp, self.counters.ticks, robot_mode,
                              self._wire_safety_mode(st), int(_MODE_TO_WIRE[self.pipe.mode]), status,
-                             stamp_s, self._next("arm"))
+                             stamp_s, self._next("arm") if seq is None else seq)
 
     def step_reply(self) -> m.StepReply:
         """The state now, as a lockstep step reply (no seq advance on the stream counters)."""
         stamp = self.hw.clock.now_s()
         out = self._last_out
         w_ctrl = out.wrench_ctrl if out is not None and out.wrench_ctrl is not None else np.zeros(6)
-        arm = self.arm_state_msg(self._last_state, stamp)
+        arm = self.arm_state_msg(self._last_state, stamp, self._seq["arm"])
         wr = m.WrenchMsg(_finite_or_zero(self._last_wrench), _finite_or_zero(w_ctrl), "ft_sensor",
                          self._ctrl_frame, stamp, self._seq["wrench"], self._ctrl_flags)
         return m.StepReply(arm, wr, self.safety_status(stamp), stamp)

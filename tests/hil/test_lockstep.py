@@ -410,3 +410,58 @@ def test_the_sim_daemon_compensates_the_simulated_tools_weight(daemon_factory) -
             assert f < 0.3, f"tilt {tilt} rad: {f:.2f} N of phantom external force"
             assert np.linalg.norm(r.wrench.wrench_ft[:3]) > 3.0  # the sensor itself reads the tool's weight
     assert "pipeline payload from the simulated tool: 0.425 kg" in d.log()
+
+
+def test_a_render_steps_frame_is_the_one_camera_frame_returns(ls_daemon) -> None:
+    """The frame comes after the step's reply: camera_frame() right after step(render=True)
+    returned the previous step's frame five times out of six."""
+    with ls_daemon.client() as c:
+        c.subscribe_camera()
+        time.sleep(0.2)
+        for _ in range(4):
+            r = c.step(5, render=True)
+            f = c.camera_frame(timeout_s=20.0)
+            assert f.stamp_s == r.arm.stamp_s, (f.stamp_s, r.arm.stamp_s)
+
+
+def test_step_replies_take_no_state_sequence_numbers(ls_daemon) -> None:
+    """The reply's arm state took a number of the state stream: a subscriber counting gaps saw
+    one lost state per step."""
+    with ls_daemon.client() as c:
+        seen: list[tuple[int, int]] = []
+        c.subscribe_state(lambda s: seen.append((s.seq, s.tick)))
+        time.sleep(0.2)
+        replies = [c.step(1) for _ in range(5)]
+        deadline = time.monotonic() + 5.0
+        while len([t for _, t in seen if t >= replies[-1].arm.tick]) == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        by_tick = dict((t, s) for s, t in seen)
+        for r in replies:
+            assert by_tick[r.arm.tick] == r.arm.seq
+        seqs = [by_tick[r.arm.tick] for r in replies]
+        assert seqs == list(range(seqs[0], seqs[0] + 5)), seqs
+
+
+def test_a_reset_reply_carries_no_wrench_of_the_last_episode(ls_daemon) -> None:
+    with ls_daemon.client() as c:
+        r = c.step(1)
+        c.step(1, m.SelectController(m.ControllerMode.ADMITTANCE))
+        c.step(1, m.PoseOffset(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0])))
+        c.step(50)  # moving: the controller's wrench is not zero
+        r = c.reset_world()
+        assert np.array_equal(r.wrench.wrench_ctrl, np.zeros(6)), r.wrench.wrench_ctrl
+        c.step(1, m.SelectController(m.ControllerMode.POSITION))
+
+
+def test_the_cadence_camera_keeps_its_rate_in_simulated_time(daemon_factory) -> None:
+    """Each next frame was due a period after the tick that rendered, not after the one
+    before it: at 30 Hz on 2 ms ticks frames came every 34 ms (29.4 Hz)."""
+    d = daemon_factory("--hardware", "sim", "--clock", "lockstep", "--lockstep-camera", "cadence",
+                       robot_id="ls_cadence")
+    with d.client() as c:
+        c.step(1)
+        t0 = c.step(1).arm.stamp_s
+        frames0 = c.info()["camera"]["frames_published"]
+        c.step(1500)  # 3 s of simulated time
+        frames = c.info()["camera"]["frames_published"] - frames0
+    assert frames in (89, 90, 91), f"{frames} frames in 3 s at 30 Hz (from t = {t0:g} s)"
