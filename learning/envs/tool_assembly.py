@@ -203,6 +203,8 @@ class StepAccumulator:
         self.failed = False
         self.peak_f = self.peak_t = self.peak_fn = self.peak_tn = 0.0
         self.sum_fz = self.sum_tz = 0.0
+        self.n_samples = 0  # what the means divide by: a step that fails early, or a backend that
+        # samples every few control steps (the daemon's ticks_per_query), adds fewer than n_ctrl
         self.ext = np.zeros(6)
 
     def add(self, ext: np.ndarray) -> bool:
@@ -218,6 +220,7 @@ class StepAccumulator:
         self.peak_fn, self.peak_tn = max(self.peak_fn, f), max(self.peak_tn, t)
         self.sum_fz += abs(ext[2])
         self.sum_tz += abs(ext[5])
+        self.n_samples += 1
         if f > self.cfg.force_limit_n or t > self.cfg.torque_limit_nm:
             self.failed = True
         return self.failed
@@ -238,8 +241,8 @@ class StepAccumulator:
             "T_flange": T_flange, "wrench_ext_ft": ext, "failed": self.failed,
             "success": success, "peg_depths_m": depths, "peg_offsets_m": offsets, "peak_abs_fz_n": self.peak_f,
             "peak_abs_tz_nm": self.peak_t, "peak_f_n": self.peak_fn, "peak_t_nm": self.peak_tn,
-            "mean_abs_fz_n": self.sum_fz / self.n_ctrl,
-            "mean_abs_tz_nm": self.sum_tz / self.n_ctrl,
+            "mean_abs_fz_n": self.sum_fz / max(self.n_samples, 1),
+            "mean_abs_tz_nm": self.sum_tz / max(self.n_samples, 1),
         }
 
 

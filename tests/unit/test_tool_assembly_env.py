@@ -332,3 +332,17 @@ def test_reset_options_and_a_closed_env_are_refused():
     for call in (lambda: e.reset(seed=0), lambda: e.step(np.zeros(6, np.float32)), e.unwrapped.robot_state):
         with pytest.raises(LifecycleError, match="closed"):  # a raw pybullet.error before
             call()
+
+
+def test_the_step_means_divide_by_the_samples_taken() -> None:
+    """They divided by n_ctrl: a step that failed after 3 samples, or the daemon backend
+    sampling every 10th tick (2 of 10), reported a fraction of the true mean |Fz| and |Tz|
+    (the paper's Table 3 figures)."""
+    from pdlor.learning.envs.tool_assembly import StepAccumulator, ToolAssemblyConfig
+
+    cfg = ToolAssemblyConfig(task="single-tool")
+    acc = StepAccumulator(cfg, 10)
+    for fz, tz in ((4.0, 0.1), (6.0, 0.3)):
+        assert not acc.add(np.array([0.0, 0.0, fz, 0.0, 0.0, tz]))
+    r = acc.result(np.eye(4), np.zeros(3), 0.0186, np.zeros(3), 0.0065)
+    assert r["mean_abs_fz_n"] == pytest.approx(5.0) and r["mean_abs_tz_nm"] == pytest.approx(0.2)
