@@ -224,7 +224,7 @@ def live_counters(devs: DeviceSet) -> dict[str, Any]:
         out["ft_poll_timeouts"] = ft.timeouts
         ft = ft.inner
     for name in ("frames_unknown_id", "frames_wrong_length", "frames_unexpected", "frames_other", "late_answers",
-                 "status_warnings"):
+                 "status_warnings", "slot_reselections"):
         if hasattr(ft, name):
             out[f"ft_{name}"] = getattr(ft, name)
     arm = getattr(devs, "arm", None)

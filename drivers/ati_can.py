@@ -196,6 +196,11 @@ class AtiCanForceTorque(ForceTorqueSensor):
         self.late_answers = 0
         self._unanswered_polls = 0
         """Read SG polls that timed out and whose answers may still arrive."""
+        self._reselect = False
+        """A poll timed out: the board may have rebooted (power glitch), which puts it back on
+        calibration slot 0 (the slot is not stored, spec section 4). The next poll selects the
+        configured slot again first (same matrix: only the slot is lost)."""
+        self.slot_reselections = 0
         self._logged: set[str] = set()
 
     # ------------------------------------------------------------------ lifecycle
@@ -243,11 +248,8 @@ class AtiCanForceTorque(ForceTorqueSensor):
         unit codes; plus firmware and serial. Every step is time-bounded and named in errors."""
         cfg = self.config
         slot = cfg.calibration_slot
-        echo = codec.decode_calibration_echo(
-            self._transact("set active calibration", Opcode.SET_ACTIVE_CALIBRATION,
-                           codec.encode_set_active_calibration(slot), [Opcode.SET_ACTIVE_CALIBRATION])[0])
-        if echo != slot:
-            raise ProtocolError(f"{self.name}: asked for calibration slot {slot}, sensor echoed {echo}")
+        with self._lock:
+            self._select_slot("start-up")
         fw = codec.decode_firmware(
             self._transact("read firmware version", Opcode.READ_FIRMWARE, b"", [Opcode.READ_FIRMWARE])[0])
         serial = codec.decode_serial(
@@ -424,11 +426,23 @@ class AtiCanForceTorque(ForceTorqueSensor):
 
     def _transact(self, step: str, op: int, data: bytes, expect: list[int]) -> list[bytes]:
         with self._lock:
-            self._require_bus(step)
-            self._drain(step)
-            self._send(self._message(op, data), step)
-            return self._collect(expect, time.perf_counter(), self.config.startup_step_timeout_s,
-                                 f"step '{step}'")
+            return self._transact_locked(step, op, data, expect)
+
+    def _transact_locked(self, step: str, op: int, data: bytes, expect: list[int]) -> list[bytes]:
+        self._require_bus(step)
+        self._drain(step)
+        self._send(self._message(op, data), step)
+        return self._collect(expect, time.perf_counter(), self.config.startup_step_timeout_s,
+                             f"step '{step}'")
+
+    def _select_slot(self, step: str) -> None:
+        """Set Active Calibration to the configured slot and check the echo (lock held)."""
+        slot = self.config.calibration_slot
+        echo = codec.decode_calibration_echo(self._transact_locked(
+            f"{step}: set active calibration", Opcode.SET_ACTIVE_CALIBRATION,
+            codec.encode_set_active_calibration(slot), [Opcode.SET_ACTIVE_CALIBRATION])[0])
+        if echo != slot:
+            raise ProtocolError(f"{self.name}: asked for calibration slot {slot}, sensor echoed {echo}")
 
     def _require_bus(self, op: str) -> None:
         if self._bus is None:
@@ -443,12 +457,17 @@ class AtiCanForceTorque(ForceTorqueSensor):
             self._drain(step)
             if self._unanswered_polls > 0:
                 self._await_late_answers(step)
+            if self._reselect:
+                self._select_slot(step)
+                self._reselect = False
+                self.slot_reselections += 1
             t0 = time.perf_counter()
             self._send(self._read_sg_msg, step)
             try:
                 a, b = self._collect([Opcode.READ_SG, Opcode.READ_SG_2], t0, timeout_s, step)
             except DeviceTimeoutError:
                 self._unanswered_polls += 1
+                self._reselect = True
                 raise
             self.polls += 1
         status, sg = codec.decode_sg_answer(a, b)

@@ -478,3 +478,28 @@ def test_maintenance_arguments_are_never_truncated(rig):
         with pytest.raises(LimitViolation):
             call(arg)
     assert sim.pending_base_id is None
+
+
+@pytest.mark.parametrize("rig", [{"calibrations": {0: SimCalibration.mini45_like(0),
+                                                   2: SimCalibration.mini45_like(2)}}], indirect=True)
+def test_after_a_silence_the_configured_slot_is_selected_again(rig):
+    """A power glitch: the board goes silent, reboots on slot 0 (the slot is not stored) and
+    answers again. The driver kept reading with slot 2's matrix, wrong by 1.5 N and 60 % on
+    Tz, with a clean status word."""
+    sim, make, cell = rig
+    d = make(cfg(calibration_slot=2))
+    d.configure()
+    d.zero()
+    cell.w = LOAD.copy()
+    assert np.all(np.abs(d.read().as_array() - LOAD) <= one_count_tolerance(d))
+    sim.silent = True
+    with pytest.raises(DeviceTimeoutError):
+        d.read()
+    sim.power_cycle()
+    assert sim.slot == 0
+    sim.silent = False
+    w = d.read()
+    assert sim.slot == 2 and d.slot_reselections == 1
+    assert np.all(np.abs(w.as_array() - LOAD) <= one_count_tolerance(d))
+    d.read()
+    assert d.slot_reselections == 1  # once, after the silence only
