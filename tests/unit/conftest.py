@@ -41,3 +41,29 @@ class TrackingLoop:
 def track():
     """:class:`TrackingLoop`, to build around a pipeline: ``loop = track(pipe)``."""
     return TrackingLoop
+
+
+@pytest.fixture(scope="module")
+def world():
+    """A PyBullet :class:`~pdlor.sim_hardware.world.SimWorld` at the defaults, one per test
+    module (building one costs about a second)."""
+    from pdlor.sim_hardware.world import SimWorld, SimWorldConfig
+
+    w = SimWorld(SimWorldConfig())
+    yield w
+    w.close()
+
+
+@pytest.fixture
+def w(world):  # noqa: ANN001, ANN201
+    """The module's world, reset to home with an active arm and no contact model (each test
+    starts clean)."""
+    from pdlor.drivers.base import Lifecycle
+
+    world.set_contact_model(None)
+    world.reset()
+    devs = world.devices()
+    if devs.arm.lifecycle is not Lifecycle.ACTIVE:
+        devs.arm.activate()
+    world.step(5)
+    return world

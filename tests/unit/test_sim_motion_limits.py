@@ -9,30 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from pdlor.drivers.base import Lifecycle, SafetyMode
+from pdlor.drivers.base import SafetyMode
 from pdlor.geometry import Pose, rotation_angle_rad
 from pdlor.sim_hardware.devices import _Servo
-from pdlor.sim_hardware.world import SimWorld, SimWorldConfig
+from pdlor.sim_hardware.world import SimWorldConfig
 
 DT = 0.001
-
-
-@pytest.fixture(scope="module")
-def world():
-    w = SimWorld(SimWorldConfig())
-    yield w
-    w.close()
-
-
-@pytest.fixture
-def w(world):
-    """The shared world at home with an active arm, safety state normal."""
-    world.reset()
-    arm = world.devices().arm
-    if arm.lifecycle is not Lifecycle.ACTIVE:
-        arm.activate()
-    world.step(5)
-    return world
 
 
 @pytest.mark.parametrize("step_rad", [0.5, -2.0, 0.01, 1e-4])

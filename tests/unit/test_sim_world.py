@@ -23,25 +23,6 @@ from pdlor.sim_hardware.world import (
 )
 
 
-@pytest.fixture(scope="module")
-def world():
-    w = SimWorld(SimWorldConfig())
-    yield w
-    w.close()
-
-
-@pytest.fixture
-def w(world):
-    """The shared world, reset to home with an active arm (each test starts clean)."""
-    world.set_contact_model(None)
-    world.reset()
-    devs = world.devices()
-    if devs.arm.lifecycle is not Lifecycle.ACTIVE:
-        devs.arm.activate()
-    world.step(5)
-    return world
-
-
 def _payload_mass(cfg: SimWorldConfig) -> float:
     return cfg.ft_body_mass_kg + cfg.flange_mass_kg + len(cfg.tool_geometry.peg_positions_m) * cfg.peg_mass_kg
 
