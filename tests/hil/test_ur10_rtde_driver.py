@@ -289,8 +289,8 @@ def test_a_stalled_controller_is_a_timeout_not_a_frozen_state() -> None:
         assert st.robot_mode is not None
     finally:
         os.kill(p.pid, signal.SIGCONT)
-        arm.shutdown()
         stop_sim(p)
+        arm.shutdown()
 
 
 def test_the_reset_reconnects_to_a_restarted_controller() -> None:
@@ -323,11 +323,11 @@ def test_the_reset_reconnects_to_a_restarted_controller() -> None:
             wait_still(arm)
             assert np.allclose(arm.read().q_rad, Q_HOME, atol=2e-3)
         finally:
+            stop_sim(p2)  # first: a failing shutdown must not leave a controller running
             arm.shutdown()
-            stop_sim(p2)
     finally:
-        arm.shutdown()
         stop_sim(p)
+        arm.shutdown()
 
 
 def test_watchdog_setting_is_checked() -> None:
