@@ -505,16 +505,22 @@ class ControlLoop:
             self._estop = True
             newly = not p.safety.latched
             p.safety.emergency_stop(reason)
-            if newly:  # the stop is counted and announced here, once: the tick sees it latched
-                self._trips += 1
-                self.counters.protective_stops += 1
-                self._was_latched = True
+            if newly:
+                self._count_latch()
             self._arm_protective_stop(reason)
             self._publish_event(m.SafetyRule.EMERGENCY_STOP, reason, now_s)
             return ""
         raise LimitViolation(f"{t.name} is not a command")
 
     # ------------------------------------------------------------------ helpers
+    def _count_latch(self) -> None:
+        """A stop latched outside the tick's own check (an e-stop, a device fault) is counted
+        here, once, and announced by the caller: the tick then finds it latched already (it
+        used to announce it a second time)."""
+        self._trips += 1
+        self.counters.protective_stops += 1
+        self._was_latched = True
+
     def _arm_protective_stop(self, reason: str) -> None:
         if self._has_pstop:
             try:
@@ -581,10 +587,8 @@ class ControlLoop:
             self.counters.device_faults += 1
             newly = not self.pipe.safety.latched
             self.pipe.safety.emergency_stop(f"device fault: {what}: {e}")
-            if newly:  # counted and announced here, once (as an emergency stop)
-                self._trips += 1
-                self.counters.protective_stops += 1
-                self._was_latched = True
+            if newly:  # as an emergency stop
+                self._count_latch()
             try:
                 self._arm.stop(4.0)
             except Exception as e2:  # noqa: BLE001 - the arm may be the device that failed
