@@ -733,9 +733,8 @@ class Daemon:
             if expect is m.MsgType.EMERGENCY_STOP:
                 # Whatever arrives on the e-stop key stops: a garbled stop is still a stop
                 # (a reason over 512 B, bad UTF-8, a wrong header, from a non-pdlor client).
-                msg = m.EmergencyStop(f"malformed emergency stop payload ({why})", stamp_s=time.monotonic())
-                if not loop.submit(suffix, msg):
-                    log.warning("command queue full; dropped %s", expect.name)
+                loop.submit(suffix, m.EmergencyStop(f"malformed emergency stop payload ({why})",
+                                                    stamp_s=time.monotonic()))  # always queued
             return
         now = time.monotonic()
         sink = self._sink
@@ -1173,10 +1172,12 @@ class Daemon:
                                         f"daemon shutting down: stepped {i} of {req.n_ticks} ticks").encode()
                 loop.tick(feed_watchdog=True, publish=every or i == last)
                 if cadence and hw.clock.now_s() >= self._next_render_sim_t:
-                    # the next frame one period after this one was due (not after now: frames
-                    # came every 34 ms, 29.4 Hz, at 30 Hz on 2 ms ticks)
-                    self._next_render_sim_t = max(self._next_render_sim_t + 1.0 / self.cfg.camera_rate_hz,
-                                                  hw.clock.now_s() - 1.0 / self.cfg.camera_rate_hz)
+                    # The next frame one period after this one was due, not after now (frames
+                    # came every 34 ms, 29.4 Hz, at 30 Hz on 2 ms ticks); a period after now
+                    # only if that is already past (no burst of frames catching up).
+                    period = 1.0 / self.cfg.camera_rate_hz
+                    nxt = self._next_render_sim_t + period
+                    self._next_render_sim_t = nxt if nxt > hw.clock.now_s() else hw.clock.now_s() + period
                     self._render_and_publish(cam)
             self._served_ticks = (req.n_ticks, time.monotonic() - t0)
             if cam is not None and self.cfg.lockstep_camera == "request" and req.flags & m.FLAG_RENDER:

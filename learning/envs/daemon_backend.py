@@ -382,7 +382,7 @@ class DaemonBackend(EpisodeTask):
 
     def run_policy_step(self, action: np.ndarray) -> dict[str, Any]:
         m = self._m
-        acc = StepAccumulator(self.cfg, self.n_ctrl)
+        acc = StepAccumulator(self.cfg)
         a = np.clip(np.asarray(action, dtype=np.float64), 0.0, 1.0)
         reply = self._query(1, m.Stiffness(a))
         self._advance_reference()

@@ -197,14 +197,14 @@ class StepAccumulator:
     |T| of the external wrench at the sensor over its limit, or a non-finite wrench), peaks and
     means of |Fz|, |Tz| and of the norms."""
 
-    def __init__(self, cfg: ToolAssemblyConfig, n_ctrl: int) -> None:
+    def __init__(self, cfg: ToolAssemblyConfig) -> None:
         self.cfg = cfg
-        self.n_ctrl = n_ctrl
         self.failed = False
         self.peak_f = self.peak_t = self.peak_fn = self.peak_tn = 0.0
         self.sum_fz = self.sum_tz = 0.0
         self.n_samples = 0  # what the means divide by: a step that fails early, or a backend that
-        # samples every few control steps (the daemon's ticks_per_query), adds fewer than n_ctrl
+        # samples every few control steps (the daemon's ticks_per_query), adds fewer than one a
+        # control step
         self.ext = np.zeros(6)
 
     def add(self, ext: np.ndarray) -> bool:
@@ -435,7 +435,7 @@ class InProcessBackend(EpisodeTask):
     def run_policy_step(self, action: np.ndarray) -> dict[str, Any]:
         cfg, c, ctrl, wp = self.cfg, self.cell, self.ctrl, self.wp
         ctrl.set_stiffness_action(action)
-        acc = StepAccumulator(cfg, self.n_ctrl)
+        acc = StepAccumulator(cfg)
         dt = cfg.control_dt_s
         for _ in range(self.n_ctrl):
             if self._advance_reference():

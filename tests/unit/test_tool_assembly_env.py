@@ -341,7 +341,7 @@ def test_the_step_means_divide_by_the_samples_taken() -> None:
     from pdlor.learning.envs.tool_assembly import StepAccumulator, ToolAssemblyConfig
 
     cfg = ToolAssemblyConfig(task="single-tool")
-    acc = StepAccumulator(cfg, 10)
+    acc = StepAccumulator(cfg)
     for fz, tz in ((4.0, 0.1), (6.0, 0.3)):
         assert not acc.add(np.array([0.0, 0.0, fz, 0.0, 0.0, tz]))
     r = acc.result(np.eye(4), np.zeros(3), 0.0186, np.zeros(3), 0.0065)
