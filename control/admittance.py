@@ -27,11 +27,19 @@ dynamics: the state ``(x, x')`` is carried over, so the commanded pose never jum
 
 Contact stability (why the damping floor exists): against an environment of stiffness
 ``k_env`` whose force is measured one control period after the pose was commanded, the sampled
-loop is stable only if ``B > k_env * dt / 2`` (checked numerically in
-``tests/unit/test_admittance.py``). The paper's ``2*zeta*sqrt(K*M)`` alone is far below that for
-soft ``K`` (e.g. 28 N*s/m for K=100 N/m, M=2 kg, against 100 N*s/m for k_env=1e5 N/m at
-2 ms), so ``damping_min`` defaults to 150 N*s/m and 1.5 N*m*s/rad (stable for k_env up to 1.5e5
-N/m and 1.5e3 N*m/rad at 2 ms). Set it to zeros to get the paper's damping exactly.
+loop is stable only if ``B > k_env * dt / 2``; a further lag ``tau`` of the arm behind its
+command (the force then acts on where the arm was) costs about ``k_env * tau`` more, so
+``B > k_env * (dt / 2 + tau)`` (both checked numerically in ``tests/unit/test_admittance.py``).
+The paper's ``2*zeta*sqrt(K*M)`` alone is far below that for soft ``K`` (e.g. 28 N*s/m for
+K=100 N/m, M=2 kg, against 200 N*s/m for k_env=2e5 N/m at 2 ms). The stiffest environment in
+pdlor's own simulator is the contact cell's flange drive (2e5 N/m, 2e3 N*m/rad in series with
+the contact), and the daemon's command path (IK, ruckig, the simulated UR's servo and joint
+motors) lags its command by about 0.4 ms at the 50-60 Hz of that contact mode. So
+``damping_min`` defaults to 300 N*s/m and 3 N*m*s/rad: stable against 2e5 N/m and 2e3 N*m/rad
+at 2 ms with up to ~0.5 ms of lag. (At 150 / 1.5, the value before, the loop through the daemon
+fell into a 60 Hz limit cycle on the tool face; which perturbation started it, e.g. the cadence
+of the target poses, decided whether an episode failed.) Set it to zeros to get the paper's
+damping exactly.
 """
 
 from __future__ import annotations
@@ -124,9 +132,10 @@ class AdmittanceConfig:
     """Stiffness at action 0: N/m (translation), N*m/rad (rotation). Must be > 0."""
     k_max: Vec6 = (5000.0, 5000.0, 5000.0, 100.0, 100.0, 100.0)
     """Stiffness at action 1: N/m (translation), N*m/rad (rotation). Must be >= k_min."""
-    damping_min: Vec6 = (150.0, 150.0, 150.0, 1.5, 1.5, 1.5)
+    damping_min: Vec6 = (300.0, 300.0, 300.0, 3.0, 3.0, 3.0)
     """Damping floor b_floor: N*s/m (translation), N*m*s/rad (rotation); B = max(2 zeta
-    sqrt(K M), b_floor). Keep above k_env * dt / 2 for contact stability; zeros = paper."""
+    sqrt(K M), b_floor). Keep above k_env * (dt / 2 + arm lag) for contact stability (module
+    docstring); zeros = paper."""
     initial_action: Vec6 = (0.5, 0.5, 0.5, 0.5, 0.5, 0.5)
     """Stiffness action in force until the first set_stiffness_action (values in [0, 1])."""
     max_offset_m: float = 0.05

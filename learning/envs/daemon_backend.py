@@ -61,11 +61,16 @@ Differences from the in-process backend (the two are not bit-identical):
 * The daemon's force/torque limits are 1.5x the task's (backstop); the task's own limits decide.
 * ``arm_limits_scale`` (default 10) multiplies ruckig's UR10 joint acceleration/jerk limits in
   the spawned daemon (joint speed limits kept). At 1 (the UR10's 10-15 rad/s^2, 1000-1500
-  rad/s^3) the task's admittance (2 kg virtual mass against the cell's 2e5 N/m drive spring)
-  bounces on the tool face (a ~19 Hz limit cycle, impacts growing to 30-40 N) and hits the torque
-  limit about 0.1 s after the first contact; at 100 face contact follows the in-process force
-  trace for the whole episode but the arm rings laterally (several N of payload inertia) and an
-  aligned insertion fails in the holes; 10 does both (figures in the README, Assembly tasks, Backends).
+  rad/s^3) the arm cannot follow the task's admittance (2 kg virtual mass against the cell's 2e5
+  N/m drive spring) on the tool face and the torque limit ends the episode; at 100 the simulated
+  UR's own servo limit (15 rad/s^2, not scaled) makes the arm ring; 10 follows the in-process
+  force trace on the face and inserts aligned pegs (figures in the README, Assembly tasks,
+  Backends).
+* The loop through the arm lags its command by about 0.4 ms more than in process; the
+  admittance's damping floor (300 N*s/m, :mod:`pdlor.control.admittance`) covers that against
+  the cell's drive spring. With the former 150 N*s/m the face contact fell into a 60 Hz limit
+  cycle, started by whatever small perturbation came first (the ``ticks_per_query`` cadence of
+  the target poses, for one).
 
 Spawned daemon: ``spawn=True`` (default when no endpoint is given) runs ``python -m pdlor.cli
 daemon --config <generated TOML>`` (:func:`daemon_config_toml`) on a free loopback port and stops

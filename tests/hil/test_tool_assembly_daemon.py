@@ -2,11 +2,13 @@
 subprocess on a free loopback port, real Zenoh) whose simulated world hosts the contact cell.
 
 Measured on the development machine (seed 1, single-tool, 2 mm / 2 deg hand-off error, fixed
-action (0.1, 0.1, 0.3, 0, 0, 0), first 55 steps, default arm_limits_scale 10): Fz traces of the
-two backends differ by 5.4 N at the first impact (step 7: the daemon's command path through the
-arm hits harder), then by 0.5 N on average (at most 1.7 N) while the force builds up to ~24 N;
-the daemon's peg depth (forward kinematics of the arm) is up to 0.15 mm deeper than the in-process
-one (the cell's 2e5 N/m drive spring). The tolerances below are about twice that."""
+action (0.1, 0.1, 0.3, 0, 0, 0), first 55 steps, default arm_limits_scale 10, damping floor 300
+N*s/m): Fz traces of the two backends differ by at most 0.83 N (at the first impact, step 9) and
+by 0.13 N on average while the force builds up to ~24 N; the daemon's peg depth (forward
+kinematics of the arm) is up to 0.12 mm deeper than the in-process one (the cell's 2e5 N/m drive
+spring). Multi-tool at 10 ticks per query (seed 4, 40 steps): at most 4.6 N (the first impact,
+sampled at another phase), then 0.40 N on average. The tolerances below are about twice that.
+(With the former floor of 150 N*s/m the first impact differed by 5.4 N and the mean by 0.5 N.)"""
 
 from __future__ import annotations
 
@@ -124,9 +126,9 @@ def test_seeded_episode_matches_in_process(denv):
     assert np.allclose(o_a["observation"][:6], o_b["observation"][:6], atol=1e-3)
     assert len(fz_a) == len(fz_b) == N  # neither fails nor succeeds
     diff = np.abs(fz_a - fz_b)
-    assert np.max(diff) < 10.0, np.round(fz_a - fz_b, 2)  # the first impact (through the arm)
-    assert np.mean(diff) < 1.0, np.round(fz_a - fz_b, 2)
-    assert diff[-1] < 3.0
+    assert np.max(diff) < 2.0, np.round(fz_a - fz_b, 2)  # the first impact (through the arm)
+    assert np.mean(diff) < 0.3, np.round(fz_a - fz_b, 2)
+    assert diff[-1] < 1.0
     assert np.min(fz_b) < -15.0  # the pegs press on the face (the force builds up)
     assert np.max(np.abs(d_a - d_b)) < 0.0003
     assert np.max(d_b) < 0.0005  # blocked on the face, like in process
@@ -158,3 +160,34 @@ def test_batched_ticks_and_multi_tool_frames_match_in_process():
         d.close()
     assert proc is not None and proc.poll() is not None  # stopped
     assert proc.returncode == 0
+
+
+def test_face_contact_through_the_daemon_does_not_depend_on_the_query_cadence():
+    """One peg on the face beside its hole (seed 1), mid stiffness: through the daemon, one query
+    per tick and one per 9 ticks both follow the in-process force build-up. With the former
+    damping floor (150 N*s/m, below k_env*dt/2 for the cell's 2e5 N/m drive) the loop through
+    the arm was marginal: at 1 tick per query it fell into a 60 Hz limit cycle (9-38 N), at 10 it
+    bounced to a 206 N failure at step 37, depending only on when the target poses came."""
+    N = 60
+    mid = np.full(6, 0.5)
+    inproc = ToolAssemblyEnv(task="single-tool", one_peg=True)
+    try:
+        _, fz_a, _, _ = _run(inproc, 1, mid, N)
+    finally:
+        inproc.close()
+    d1 = ToolAssemblyEnv(task="single-tool", backend="daemon", one_peg=True)
+    try:
+        d10 = ToolAssemblyEnv(task="single-tool", backend="daemon", one_peg=True,
+                              daemon_endpoint=d1.backend.endpoint, daemon_ticks_per_query=10)
+        try:
+            for env in (d1, d10):
+                _, fz_b, _, infos = _run(env, 1, mid, N)
+                assert len(fz_b) == N and not infos[-1][3]["failure"], env.backend.ticks_per_query
+                assert np.min(fz_a) < -25.0  # pressing on the face, the force built up
+                # after the first impact: the same smooth build-up, no limit cycle
+                assert np.max(np.abs(fz_a[10:] - fz_b[10:])) < 3.0, (env.backend.ticks_per_query,
+                                                                     np.round(fz_a - fz_b, 1))
+        finally:
+            d10.close()
+    finally:
+        d1.close()

@@ -11,6 +11,7 @@ import pytest
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController, discretize_msd
 from pdlor.errors import ConfigError, LimitViolation
 from pdlor.geometry import matrix_to_rotvec, rotvec_to_matrix
+from pdlor.sim_hardware.contact_cell import ContactCellConfig
 
 DT = 0.002
 PAPER = AdmittanceConfig(damping_min=(0.0,) * 6)  # B = 2 zeta sqrt(K M) exactly
@@ -114,9 +115,10 @@ def test_free_dynamics_stable_over_whole_stiffness_range(dt: float, floor: bool)
 
 
 def _wall_run(cfg: AdmittanceConfig, axis: int, action: float, k_env: float, depth: float,
-              steps: int = 1500) -> tuple[np.ndarray, float]:
+              steps: int = 1500, lag_s: float = 0.0) -> tuple[np.ndarray, float]:
     """Closed loop with a unilateral spring wall on one axis. The wall's force is computed from
-    the commanded pose and fed back at the next tick (perfect tracking, one-period delay)."""
+    the commanded pose and fed back at the next tick (one-period delay); ``lag_s`` > 0: from
+    where an arm that lags its command by that much is (the command interpolated back)."""
     ctrl = AdmittanceController(cfg)
     ctrl.set_stiffness_action(np.full(6, action))
     T0 = _T()
@@ -133,12 +135,14 @@ def _wall_run(cfg: AdmittanceConfig, axis: int, action: float, k_env: float, dep
     ctrl.set_reference(ref)
     forces = np.empty(steps)
     w = np.zeros(6)
+    s_prev = 0.0
     for k in range(steps):
         T = ctrl.command()
         if axis < 3:
             s = T[axis, 3] - T0[axis, 3]
         else:
             s = matrix_to_rotvec(T[:3, :3] @ T0[:3, :3].T)[axis - 3]
+        s, s_prev = s - lag_s / DT * (s - s_prev), s
         pen = s - gap
         f = -k_env * pen if pen > 0.0 else 0.0
         forces[k] = f
@@ -149,11 +153,23 @@ def _wall_run(cfg: AdmittanceConfig, axis: int, action: float, k_env: float, dep
     return forces, f_eq
 
 
-@pytest.mark.parametrize("axis,k_env,depth", [(0, 1e5, 0.005), (2, 1e5, 0.005), (4, 1e3, 0.05)])
-def test_stiff_wall_contact_is_stable_over_whole_stiffness_range(axis: int, k_env: float, depth: float) -> None:
+# The contact cell's flange drive: the stiffest environment in pdlor's simulator (it is in series
+# with the contact), and the lag of the daemon's command path (IK, ruckig, the simulated UR's
+# servo and joint motors) behind its command at that contact's 50-60 Hz.
+CELL = ContactCellConfig()
+CELL_K_N_M, CELL_K_NM_RAD = CELL.drive_stiffness_n_m[2], CELL.drive_rot_stiffness_nm_rad
+ARM_LAG_S = 0.0004
+
+
+@pytest.mark.parametrize("axis,k_env,depth,lag_s", [
+    (0, 1e5, 0.005, 0.0), (2, 1e5, 0.005, 0.0), (4, 1e3, 0.05, 0.0),
+    (2, CELL_K_N_M, 0.005, 0.0), (4, CELL_K_NM_RAD, 0.05, 0.0),
+    (0, CELL_K_N_M, 0.005, ARM_LAG_S), (2, CELL_K_N_M, 0.005, ARM_LAG_S), (4, CELL_K_NM_RAD, 0.05, ARM_LAG_S)])
+def test_stiff_wall_contact_is_stable_over_whole_stiffness_range(axis: int, k_env: float, depth: float,
+                                                                 lag_s: float) -> None:
     cfg = AdmittanceConfig()  # default damping floor
     for a in np.linspace(0.0, 1.0, 8):
-        forces, f_eq = _wall_run(cfg, axis, a, k_env, depth)
+        forces, f_eq = _wall_run(cfg, axis, a, k_env, depth, lag_s=lag_s)
         contact = np.nonzero(forces != 0.0)[0]
         assert len(contact) > 0, "never touched the wall"
         # impacts: none after the first one is harder than the first
@@ -181,6 +197,28 @@ def test_stiff_wall_without_damping_floor_goes_unstable() -> None:
     tail = np.abs(forces[-200:] - f_eq)
     assert tail.max() > 0.5 * abs(f_eq)
     assert len(contact) > 0
+
+
+@pytest.mark.parametrize("lag_s", [0.0, ARM_LAG_S])
+def test_the_former_floor_goes_unstable_against_the_contact_cell(lag_s: float) -> None:
+    """The floor before (150 N*s/m) is below k_env*dt/2 = 200 N*s/m for the cell's 2e5 N/m:
+    through the daemon's arm that loop fell into a 60 Hz limit cycle on the tool face."""
+    old = dataclasses.replace(AdmittanceConfig(), damping_min=(150.0, 150.0, 150.0, 1.5, 1.5, 1.5))
+    forces, f_eq = _wall_run(old, 2, 0.5, CELL_K_N_M, 0.005, lag_s=lag_s)
+    assert np.abs(forces[-200:] - f_eq).max() > 0.5 * abs(f_eq)
+
+
+def test_lag_costs_k_env_tau_of_damping() -> None:
+    """Just above k_env*dt/2 the loop settles with a perfect arm but not behind a 0.4 ms lag;
+    above k_env*(dt/2 + tau) it settles behind it too."""
+    def settles(b: float, lag_s: float) -> bool:
+        cfg = dataclasses.replace(AdmittanceConfig(), damping_min=(b,) * 3 + (3.0,) * 3)
+        forces, f_eq = _wall_run(cfg, 2, 0.0, CELL_K_N_M, 0.005, lag_s=lag_s)
+        return bool(np.abs(forces[-200:] - f_eq).max() < 0.01 * abs(f_eq))
+
+    k = CELL_K_N_M
+    assert settles(1.1 * k * DT / 2, 0.0) and not settles(1.1 * k * DT / 2, ARM_LAG_S)
+    assert settles(1.1 * k * (DT / 2 + ARM_LAG_S), ARM_LAG_S)
 
 
 def test_damping_floor_threshold_is_k_env_dt_over_2() -> None:
