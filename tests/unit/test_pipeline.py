@@ -447,8 +447,11 @@ def test_a_moves_speed_caps_end_with_it_a_mode_switch_holds_at_the_full_limits(u
 
     t_plain, d_plain = stop_after_switch(False)
     t_after, d_after = stop_after_switch(True)
-    assert t_plain < 0.2
-    assert t_after == pytest.approx(t_plain, abs=0.01) and d_after == pytest.approx(d_plain, abs=1e-4)
+    # tens of ms either way (ruckig's stop time depends on the exact velocity and acceleration
+    # at the switch: 36 and 58 ms here), the same stopping distance; with the caps kept it
+    # took seconds and 0.34 rad
+    assert t_plain < 0.2 and t_after < 0.2
+    assert d_after == pytest.approx(d_plain, abs=1e-4)
 
 
 @pytest.mark.parametrize("which", ["admittance", "pd_force"])
