@@ -441,6 +441,10 @@ class Ur10RtdeArm(Arm):
         controller gone) the arm cannot be commanded anyway: NotConnectedError."""
         self._require_readable()
         ctl = self._ctl
+        if self._recovering:
+            # a reset is re-establishing the link (its thread owns it); the daemon's reset
+            # ends by stopping the arm again when the cause persists
+            raise NotConnectedError(f"{self.name}: protective stop ({reason}): a reset owns the control link")
         if ctl is None or not ctl.isConnected():
             raise NotConnectedError(f"{self.name}: protective stop ({reason}): no RTDE control link")
         if self._receiver().isProtectiveStopped():
@@ -454,20 +458,23 @@ class Ur10RtdeArm(Arm):
         control script when the controller stopped ours without a protective stop (its RTDE
         watchdog, after the driver went quiet for longer than it allows); nothing otherwise.
         Blocks for up to about 6 s (dashboard round trip, new control script), so the daemon
-        calls it off its control thread."""
-        if self._rx is None or not self._rx.isConnected():
-            self._reconnect()
-        if self._receiver().isProtectiveStopped():
-            self.recover()
-            return
-        ctl = self._ctl
-        if self.lifecycle is Lifecycle.ACTIVE and ctl is not None and ctl.isConnected() \
-                and not ctl.isProgramRunning():
-            self._recovering = True
-            try:
+        calls it off its control thread; while it runs, the loop's reads keep off the control link
+        (ur_rtde's interface is not thread-safe: a read arming the new link's watchdog while
+        setTcp waited for the controller hung the reset for good)."""
+        self._recovering = True
+        try:
+            if self._rx is None or not self._rx.isConnected():
+                self._reconnect()
+            if self._receiver().isProtectiveStopped():
+                self._require_active("recover")
+                self._recover()
+                return
+            ctl = self._ctl
+            if self.lifecycle is Lifecycle.ACTIVE and ctl is not None and ctl.isConnected() \
+                    and not ctl.isProgramRunning():
                 self._restart_script()
-            finally:
-                self._recovering = False
+        finally:
+            self._recovering = False
 
     def _reconnect(self) -> None:
         """The RTDE link is gone (the controller restarted, a cable): ur_rtde does not reconnect

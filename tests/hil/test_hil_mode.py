@@ -81,6 +81,7 @@ class Proc:
     proc: subprocess.Popen
     log_path: Path
     ready_line: str
+    cmd: list[str]
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
@@ -114,7 +115,7 @@ def _start(cmd: list[str], log_path: Path, timeout_s: float = 60.0) -> Proc:
     while time.monotonic() < deadline and proc.poll() is None:
         ready = [ln for ln in got if "ready" in ln]
         if ready:
-            return Proc(proc, log_path, ready[0].strip())
+            return Proc(proc, log_path, ready[0].strip(), cmd)
         time.sleep(0.05)
     if proc.poll() is None:
         proc.kill()
@@ -159,7 +160,7 @@ def cell() -> Iterator[Cell]:
         raise
     c = Cell(sim, daemon, host, sim_ep, d_ep, "hilmode")
     yield c
-    for p in (daemon, sim):
+    for p in (c.daemon, c.sim):  # (a test restarts the simulator)
         try:
             p.stop()
         except AssertionError:
@@ -318,6 +319,53 @@ def test_a_daemon_stop_is_the_controllers_protective_stop_and_reset_recovers_it(
         while np.max(np.abs(truth.arm.q_rad - target)) > 3e-3 and time.monotonic() < deadline:  # type: ignore[union-attr]
             time.sleep(0.02)
         np.testing.assert_allclose(truth.arm.q_rad, target, atol=3e-3)  # type: ignore[union-attr]
+
+
+def test_the_daemon_recovers_a_cell_that_died_and_came_back_through_one_reset(cell: Cell, truth: GroundTruth) -> None:
+    """The whole simulated cell (UR controller, ATI board, camera) is killed and started again,
+    as after a power cycle. The daemon latches a device fault, keeps serving and refuses motion;
+    once the cell answers again, one reset_protective_stop reconnects the UR driver (a new RTDE
+    session and control script on the restarted controller) and a move goes through to the new
+    physics."""
+    from pdlor.errors import SafetyStop
+
+    with cell.client() as c:
+        q0 = c.wait_state().q_rad
+        cell.sim.proc.kill()
+        cell.sim.proc.wait()
+        st = c.wait_until(lambda s: s.protective_stop, 10.0)
+        info = c.info()  # the daemon still answers
+        assert info["counters"]["device_faults"] >= 1, info["counters"]
+        with pytest.raises(SafetyStop, match="refused"):
+            c.move_joint(q0 + 0.05, wait=True)
+        truth.arm = None
+        cell.sim = _start(cell.sim.cmd, cell.sim.log_path.with_name("sim_restarted.log"))
+        truth.wait("arm", 20.0)  # the new controller publishes its physics
+        # the drivers see the new cell within a few reads; until then a reset is refused
+        deadline = time.monotonic() + 30.0
+        while True:
+            try:
+                ack = c.reset_protective_stop(wait=True, timeout_s=15.0)
+            except SafetyStop as e:
+                assert time.monotonic() < deadline, f"reset still refused: {e}\n{cell.daemon.log()[-3000:]}"
+                time.sleep(0.5)
+                continue
+            break
+        assert ack is not None and ack.accepted, ack
+        st = c.wait_until(lambda s: not s.protective_stop and s.safety_mode == 1, 10.0)
+        target = st.q_rad + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.08])
+        c.move_joint(target, wait=True, timeout_s=20.0)
+        deadline = time.monotonic() + 3.0
+        while np.max(np.abs(truth.arm.q_rad - target)) > 3e-3 and time.monotonic() < deadline:  # type: ignore[union-attr]
+            time.sleep(0.02)
+        np.testing.assert_allclose(truth.arm.q_rad, target, atol=3e-3)  # type: ignore[union-attr]
+        # the F/T reading comes from the restarted ATI board again: the new physics' wrench
+        truth.wrench = None
+        gt = truth.wait("wrench")
+        time.sleep(0.3)
+        w = c.wrench()
+        assert w is not None
+        np.testing.assert_allclose(w.wrench_ft, gt.wrench_ft, atol=0.05)  # type: ignore[union-attr]
 
 
 def test_sigterm_stops_daemon_and_simulator_cleanly(cell: Cell) -> None:

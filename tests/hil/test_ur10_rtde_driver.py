@@ -17,7 +17,7 @@ import pytest
 
 from pdlor.drivers.base import RobotMode, SafetyMode
 from pdlor.drivers.ur10_rtde import Ur10RtdeArm, Ur10RtdeConfig
-from pdlor.errors import LifecycleError, LimitViolation, NotConnectedError, SafetyStop
+from pdlor.errors import LifecycleError, LimitViolation, NotConnectedError, PdlorError, SafetyStop
 from pdlor.geometry import Pose
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
@@ -327,6 +327,71 @@ def test_the_reset_reconnects_to_a_restarted_controller() -> None:
             arm.shutdown()
     finally:
         stop_sim(p)
+        arm.shutdown()
+
+
+def test_the_reset_after_a_controller_restart_while_the_loop_reads() -> None:
+    """The daemon's loop reads at 500 Hz while its reset thread reconnects. A read used to
+    arm the new control link's watchdog (setWatchdog) while the reset thread's setTcp waited
+    for the controller on the same link; ur_rtde's interface is not thread-safe, and the reset
+    hung in setTcp for good (the daemon never acknowledged it; about one restart in three).
+    Reads keep off the control link for the whole reset now. Three restarts, a reader at
+    2 kHz."""
+    import threading
+
+    p, host = start_sim()
+    arm = Ur10RtdeArm(Ur10RtdeConfig(host=host, max_stale_s=0.5))
+    stop = threading.Event()
+    reads = {"ok": 0, "failed": 0}
+
+    def loop() -> None:
+        while not stop.is_set():
+            try:
+                arm.read()
+                reads["ok"] += 1
+            except PdlorError:
+                reads["failed"] += 1
+            time.sleep(0.0005)
+
+    procs = [p]
+    reader = threading.Thread(target=loop, daemon=True)
+    try:
+        arm.activate()
+        reading_for(arm, 0.2)
+        reader.start()
+        for cycle in range(3):
+            os.kill(procs[-1].pid, signal.SIGKILL)
+            procs[-1].wait(5)
+            p2 = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host,
+                                   "--unlock-delay-s", "0.3"], stdout=subprocess.PIPE,
+                                  stderr=subprocess.DEVNULL, text=True)
+            procs.append(p2)
+            assert p2.stdout is not None and p2.stdout.readline().startswith("pdlor sim ur10: URControl")
+            done = threading.Event()
+            errors: list[BaseException] = []
+
+            def reset(done: threading.Event = done, errors: list[BaseException] = errors) -> None:
+                try:
+                    arm.reset_protective_stop()
+                except BaseException as e:  # noqa: BLE001 - reported below
+                    errors.append(e)
+                done.set()
+
+            threading.Thread(target=reset, daemon=True).start()
+            assert done.wait(15.0), f"the reset hung (restart {cycle + 1})"
+            assert not errors, errors
+            n, kicks = reads["ok"], arm.watchdog_kicks
+            time.sleep(0.3)
+            assert reads["ok"] > n  # the loop reads the new controller
+            assert arm.watchdog_kicks > kicks  # and its reads guard the new control script again
+        arm.move_joint(Q_HOME, 1.0, 2.0)
+        wait_still(arm)
+        assert np.allclose(arm.read().q_rad, Q_HOME, atol=2e-3)
+    finally:
+        stop.set()
+        reader.join(2.0)
+        for q in reversed(procs):
+            stop_sim(q)
         arm.shutdown()
 
 
