@@ -419,9 +419,13 @@ class Ur10RtdeArm(Arm):
             self._fail("move_pose")
 
     def stop(self, decel_rad_s2: float = 2.0) -> None:
-        """stopJ (asynchronous). Without an active control link there is nothing to stop."""
+        """stopJ (asynchronous). Without an active control link there is nothing to stop.
+        During a reset (another thread owns the link, ur_rtde is not thread-safe; the arm is
+        stopped anyway) NotConnectedError."""
         self._require_readable()
         a = check_positive("decel_rad_s2", decel_rad_s2)
+        if self._recovering:
+            raise NotConnectedError(f"{self.name}: stop: a reset owns the control link")
         ctl = self._ctl
         if ctl is None:
             return

@@ -167,6 +167,46 @@ def test_protective_stop_raises_safety_stop_then_recovers(arm: Ur10RtdeArm) -> N
     np.testing.assert_allclose(arm.read().q_rad, Q_HOME, atol=1e-3)
 
 
+def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
+    """The daemon's loop may ask for a stop (a device fault) or a protective stop while its
+    reset thread recovers the arm; ur_rtde's interface is not thread-safe, so neither calls
+    into the link then: both say a reset owns it, and the reset completes."""
+    import threading
+
+    arm.activate()
+    arm._ctl.triggerProtectiveStop()
+    t_end = time.monotonic() + 2.0
+    while arm.read().safety_mode is not SafetyMode.PROTECTIVE_STOP and time.monotonic() < t_end:
+        time.sleep(0.01)
+    time.sleep(0.35)  # the simulator's unlock delay
+    errors: list[BaseException] = []
+
+    def reset() -> None:
+        try:
+            arm.reset_protective_stop()
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    t = threading.Thread(target=reset, daemon=True)
+    t.start()
+    t_end = time.monotonic() + 2.0
+    while not arm._recovering and t.is_alive() and time.monotonic() < t_end:
+        pass
+    assert arm._recovering, "the reset was not seen running"
+    with pytest.raises(NotConnectedError, match="a reset owns the control link"):
+        arm.stop()
+    with pytest.raises(NotConnectedError, match="a reset owns the control link"):
+        arm.protective_stop("device fault meanwhile")
+    arm.read()  # reads go on (they keep off the control link)
+    t.join(15.0)
+    assert not t.is_alive() and not errors, errors
+    assert arm.read().safety_mode is SafetyMode.NORMAL
+    arm.stop()  # the link is the caller's again
+    arm.move_joint(Q_HOME, 1.0, 2.0)
+    wait_still(arm)
+    np.testing.assert_allclose(arm.read().q_rad, Q_HOME, atol=1e-3)
+
+
 def test_dead_controller_raises_not_connected() -> None:
     p, host = start_sim()
     arm = Ur10RtdeArm(Ur10RtdeConfig(host=host))
