@@ -366,6 +366,11 @@ def test_the_daemon_recovers_a_cell_that_died_and_came_back_through_one_reset(ce
         w = c.wrench()
         assert w is not None
         np.testing.assert_allclose(w.wrench_ft, gt.wrench_ft, atol=0.05)  # type: ignore[union-attr]
+        # and the camera's frames come from the new renderer
+        f = c.camera_frame(timeout_s=15.0)
+        f2 = c.camera_frame(timeout_s=15.0, newer_than=f.sequence)
+        assert f2.sequence > f.sequence and f2.stamp_s > f.stamp_s
+        assert (f2.depth_m > 0).mean() > 0.8
 
 
 def test_sigterm_stops_daemon_and_simulator_cleanly(cell: Cell) -> None:
