@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -166,6 +167,10 @@ def _safety_mode(v: int) -> SafetyMode:
         return SafetyMode.FAULT
 
 
+_LINK_WAIT_S = 10.0
+"""deactivate / shutdown wait at most this long for a running reset (about 6 s at most)."""
+
+
 class Ur10RtdeArm(Arm):
     """A UR10 (PolyScope 5 / e-Series or CB3) driven over RTDE through ur_rtde."""
 
@@ -181,6 +186,9 @@ class Ur10RtdeArm(Arm):
         self._last_kick = -math.inf
         self._last_stamp: tuple[float, float] | None = None  # (controller timestamp, monotonic when it changed)
         self._recovering = False
+        self._link_lock = threading.Lock()
+        """Held by a reset (its thread) for its whole run, and around the loop thread's own
+        watchdog, stop and protective-stop calls: ur_rtde's interfaces are not thread-safe."""
         self._watchdog_armed = False
         self.watchdog_kicks = 0
         self._T_tool0_tcp = _pose_matrix(list(self.config.tcp_offset))
@@ -248,8 +256,13 @@ class Ur10RtdeArm(Arm):
         now = time.monotonic()
         if self._watchdog_armed and now - self._last_kick < self._kick_every_s:
             return
+        if not self._link_lock.acquire(blocking=False):
+            return  # a reset began meanwhile: its thread owns the link
         self._last_kick = now
         try:
+            ctl = self._ctl
+            if ctl is None:
+                return
             if not ctl.isProgramRunning():
                 return  # no script (stopped, protective stop): nothing to guard
             if not self._watchdog_armed:
@@ -262,27 +275,48 @@ class Ur10RtdeArm(Arm):
                 self.watchdog_kicks += 1
         except RuntimeError as e:  # the link broke: the next command says so
             log.debug("%s: watchdog: %s", self.name, e)
+        finally:
+            self._link_lock.release()
+
+    def _take_link(self, op: str) -> bool:
+        """Wait for a running reset to let go of the link (it takes up to ~6 s); True when
+        taken (release it), False after ``_LINK_WAIT_S``: ``op`` goes on regardless."""
+        if self._link_lock.acquire(timeout=_LINK_WAIT_S):
+            return True
+        log.warning("%s: %s: a reset still holds the control link after %g s; going on", self.name, op,
+                    _LINK_WAIT_S)
+        return False
 
     def _on_deactivate(self) -> None:
-        ctl, self._ctl = self._ctl, None
-        if ctl is None:
-            return
+        held = self._take_link("deactivate")
         try:
-            if ctl.isConnected() and ctl.isProgramRunning():
-                ctl.stopJ(self.config.stop_on_deactivate_decel_rad_s2, False)
-                ctl.stopScript()
-        except RuntimeError:
-            pass
+            ctl, self._ctl = self._ctl, None
+            if ctl is None:
+                return
+            try:
+                if ctl.isConnected() and ctl.isProgramRunning():
+                    ctl.stopJ(self.config.stop_on_deactivate_decel_rad_s2, False)
+                    ctl.stopScript()
+            except RuntimeError:
+                pass
+            finally:
+                ctl.disconnect()
         finally:
-            ctl.disconnect()
+            if held:
+                self._link_lock.release()
 
     def _on_shutdown(self) -> None:
-        if self._ctl is not None:
-            self._ctl.disconnect()
-            self._ctl = None
-        rx, self._rx = self._rx, None
-        if rx is not None:
-            rx.disconnect()
+        held = self._take_link("shutdown")
+        try:
+            if self._ctl is not None:
+                self._ctl.disconnect()
+                self._ctl = None
+            rx, self._rx = self._rx, None
+            if rx is not None:
+                rx.disconnect()
+        finally:
+            if held:
+                self._link_lock.release()
 
     # ------------------------------------------------------------------ state
 
@@ -424,16 +458,19 @@ class Ur10RtdeArm(Arm):
         stopped anyway) NotConnectedError."""
         self._require_readable()
         a = check_positive("decel_rad_s2", decel_rad_s2)
-        if self._recovering:
+        if self._recovering or not self._link_lock.acquire(blocking=False):
             raise NotConnectedError(f"{self.name}: stop: a reset owns the control link")
-        ctl = self._ctl
-        if ctl is None:
-            return
-        self._receiver()
-        if not ctl.isConnected():
-            raise NotConnectedError(f"{self.name}: RTDE control connection lost")
-        if ctl.isProgramRunning():
-            self._call(ctl.stopJ, a, True)
+        try:
+            ctl = self._ctl
+            if ctl is None:
+                return
+            self._receiver()
+            if not ctl.isConnected():
+                raise NotConnectedError(f"{self.name}: RTDE control connection lost")
+            if ctl.isProgramRunning():
+                self._call(ctl.stopJ, a, True)
+        finally:
+            self._link_lock.release()
 
     # ------------------------------------------------------------------ recovery
 
@@ -444,17 +481,20 @@ class Ur10RtdeArm(Arm):
         :class:`~pdlor.sim_hardware.devices.SimArm`. Without a control link (inactive, or the
         controller gone) the arm cannot be commanded anyway: NotConnectedError."""
         self._require_readable()
-        ctl = self._ctl
-        if self._recovering:
+        if self._recovering or not self._link_lock.acquire(blocking=False):
             # a reset is re-establishing the link (its thread owns it); the daemon's reset
             # ends by stopping the arm again when the cause persists
             raise NotConnectedError(f"{self.name}: protective stop ({reason}): a reset owns the control link")
-        if ctl is None or not ctl.isConnected():
-            raise NotConnectedError(f"{self.name}: protective stop ({reason}): no RTDE control link")
-        if self._receiver().isProtectiveStopped():
-            return  # already stopped (a second trip while latched)
-        if not self._call(ctl.triggerProtectiveStop):
-            raise SafetyStop(f"{self.name}: the controller did not take the protective stop ({reason})")
+        try:
+            ctl = self._ctl
+            if ctl is None or not ctl.isConnected():
+                raise NotConnectedError(f"{self.name}: protective stop ({reason}): no RTDE control link")
+            if self._receiver().isProtectiveStopped():
+                return  # already stopped (a second trip while latched)
+            if not self._call(ctl.triggerProtectiveStop):
+                raise SafetyStop(f"{self.name}: the controller did not take the protective stop ({reason})")
+        finally:
+            self._link_lock.release()
 
     def reset_protective_stop(self) -> None:
         """The daemon's reset: first a new RTDE link if the old one is gone (the controller
@@ -465,6 +505,10 @@ class Ur10RtdeArm(Arm):
         calls it off its control thread; while it runs, the loop's reads keep off the control link
         (ur_rtde's interface is not thread-safe: a read arming the new link's watchdog while
         setTcp waited for the controller hung the reset for good)."""
+        with self._link_lock:
+            self._reset_locked()
+
+    def _reset_locked(self) -> None:
         self._recovering = True
         try:
             if self._rx is None or not self._rx.isConnected():
@@ -502,11 +546,12 @@ class Ur10RtdeArm(Arm):
         """After a protective stop: unlock it through the dashboard and restart the control
         script. Raises SafetyStop if the controller refuses (e.g. within 5 s of the stop)."""
         self._require_active("recover")
-        self._recovering = True  # the loop's reads keep off the control link meanwhile
-        try:
-            self._recover()
-        finally:
-            self._recovering = False
+        with self._link_lock:
+            self._recovering = True  # the loop's reads keep off the control link meanwhile
+            try:
+                self._recover()
+            finally:
+                self._recovering = False
 
     def _recover(self) -> None:
         import dashboard_client

@@ -207,6 +207,37 @@ def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
     np.testing.assert_allclose(arm.read().q_rad, Q_HOME, atol=1e-3)
 
 
+def test_shutdown_waits_for_a_running_reset(arm: Ur10RtdeArm) -> None:
+    """A daemon stopping while its reset thread recovers the arm: shutdown waits for the reset
+    to let go of the link instead of disconnecting it under the other thread."""
+    import threading
+
+    arm.activate()
+    arm._ctl.triggerProtectiveStop()
+    t_end = time.monotonic() + 2.0
+    while arm.read().safety_mode is not SafetyMode.PROTECTIVE_STOP and time.monotonic() < t_end:
+        time.sleep(0.01)
+    time.sleep(0.35)  # the simulator's unlock delay
+    errors: list[BaseException] = []
+
+    def reset() -> None:
+        try:
+            arm.reset_protective_stop()
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    t = threading.Thread(target=reset, daemon=True)
+    t.start()
+    t_end = time.monotonic() + 2.0
+    while not arm._recovering and t.is_alive() and time.monotonic() < t_end:
+        pass
+    assert arm._recovering, "the reset was not seen running"
+    arm.shutdown()
+    t.join(5.0)
+    assert not t.is_alive()
+    assert not errors, errors  # the reset ran to its end on a link nobody closed under it
+
+
 def test_dead_controller_raises_not_connected() -> None:
     p, host = start_sim()
     arm = Ur10RtdeArm(Ur10RtdeConfig(host=host))
