@@ -167,10 +167,9 @@ def test_protective_stop_raises_safety_stop_then_recovers(arm: Ur10RtdeArm) -> N
     np.testing.assert_allclose(arm.read().q_rad, Q_HOME, atol=1e-3)
 
 
-def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
-    """The daemon's loop may ask for a stop (a device fault) or a protective stop while its
-    reset thread recovers the arm; ur_rtde's interface is not thread-safe, so neither calls
-    into the link then: both say a reset owns it, and the reset completes."""
+def _reset_running_in_a_thread(arm: Ur10RtdeArm):  # noqa: ANN202 - (Thread, list of errors)
+    """Protective-stop the active arm, wait out the simulator's unlock delay, and start the
+    daemon's reset (reset_protective_stop) in a thread; returns once the reset is under way."""
     import threading
 
     arm.activate()
@@ -184,7 +183,7 @@ def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
     def reset() -> None:
         try:
             arm.reset_protective_stop()
-        except BaseException as e:  # noqa: BLE001 - reported below
+        except BaseException as e:  # noqa: BLE001 - reported by the caller
             errors.append(e)
 
     t = threading.Thread(target=reset, daemon=True)
@@ -193,6 +192,14 @@ def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
     while not arm._recovering and t.is_alive() and time.monotonic() < t_end:
         pass
     assert arm._recovering, "the reset was not seen running"
+    return t, errors
+
+
+def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
+    """The daemon's loop may ask for a stop (a device fault) or a protective stop while its
+    reset thread recovers the arm; ur_rtde's interface is not thread-safe, so neither calls
+    into the link then: both say a reset owns it, and the reset completes."""
+    t, errors = _reset_running_in_a_thread(arm)
     with pytest.raises(NotConnectedError, match="a reset owns the control link"):
         arm.stop()
     with pytest.raises(NotConnectedError, match="a reset owns the control link"):
@@ -210,28 +217,7 @@ def test_a_reset_owns_the_control_link_while_it_runs(arm: Ur10RtdeArm) -> None:
 def test_shutdown_waits_for_a_running_reset(arm: Ur10RtdeArm) -> None:
     """A daemon stopping while its reset thread recovers the arm: shutdown waits for the reset
     to let go of the link instead of disconnecting it under the other thread."""
-    import threading
-
-    arm.activate()
-    arm._ctl.triggerProtectiveStop()
-    t_end = time.monotonic() + 2.0
-    while arm.read().safety_mode is not SafetyMode.PROTECTIVE_STOP and time.monotonic() < t_end:
-        time.sleep(0.01)
-    time.sleep(0.35)  # the simulator's unlock delay
-    errors: list[BaseException] = []
-
-    def reset() -> None:
-        try:
-            arm.reset_protective_stop()
-        except BaseException as e:  # noqa: BLE001 - reported below
-            errors.append(e)
-
-    t = threading.Thread(target=reset, daemon=True)
-    t.start()
-    t_end = time.monotonic() + 2.0
-    while not arm._recovering and t.is_alive() and time.monotonic() < t_end:
-        pass
-    assert arm._recovering, "the reset was not seen running"
+    t, errors = _reset_running_in_a_thread(arm)
     arm.shutdown()
     t.join(5.0)
     assert not t.is_alive()
