@@ -4,7 +4,11 @@ For every seed and fixed stiffness action: one whole episode (``max_episode_step
 ends) in process, and one through a spawned lockstep daemon (its simulated UR10 and F/T sensor,
 the contact cell hosted by its world) at each ``--ticks-per-query``. Prints each episode's
 steps, failure, success, peak |F| and |T| and mean |Fz| (``info["episode_stats"]``), then per
-backend: failures, and the median and largest difference of peak |F| from in process.
+backend: failures, the median and largest difference of peak |F| from in process, and the
+lateral ripple in contact: the RMS of the lateral force's deviation from its 32 ms moving mean
+over the 2 ms samples after the first contact (|Fz| > 2 N), median over the episodes (the
+samples the task's own checks see: every tick in process and at 1 tick per query; not reported
+at more ticks per query).
 
     .venv/bin/python bench/bench_env_backends.py [--task single-tool] [--one-peg] [--seeds 1,2,3]
         [--actions 0.3,0.5,0.8] [--ticks-per-query 1,10] [--arm-limits-scale 10]
@@ -34,15 +38,47 @@ def _action(text: str) -> np.ndarray:
     return np.asarray(parts)
 
 
-def episode(env, seed: int, action: np.ndarray) -> tuple[dict, np.ndarray]:  # noqa: ANN001
-    """(the episode's stats, its Fz at the end of each policy step in N)."""
+SAMPLES: list[np.ndarray] = []
+"""Every external wrench the task's checks see (StepAccumulator.add), for the ripple figure."""
+
+
+def _record_samples() -> None:
+    from pdlor.learning.envs.tool_assembly import StepAccumulator
+
+    add = StepAccumulator.add
+
+    def recording_add(self, ext: np.ndarray) -> bool:  # noqa: ANN001
+        SAMPLES.append(np.array(ext, dtype=np.float64))
+        return add(self, ext)
+
+    StepAccumulator.add = recording_add  # both backends check their samples through it
+
+
+def lateral_ripple_n(samples: list[np.ndarray]) -> float:
+    """RMS of |(Fx, Fy) - their 16-sample moving mean| after the first |Fz| > 2 N (N)."""
+    w = np.asarray(samples)
+    if len(w) == 0:
+        return float("nan")
+    hit = np.nonzero(np.abs(w[:, 2]) > 2.0)[0]
+    if len(hit) == 0 or len(w) - hit[0] < 48:
+        return float("nan")
+    lat = w[hit[0]:, :2]
+    k = np.ones(16) / 16.0
+    mean = np.stack([np.convolve(lat[:, i], k, mode="valid") for i in range(2)], axis=1)
+    dev = lat[8:8 + len(mean)] - mean
+    return float(np.sqrt(np.mean(np.sum(dev * dev, axis=1))))
+
+
+def episode(env, seed: int, action: np.ndarray) -> tuple[dict, np.ndarray, float]:  # noqa: ANN001
+    """(the episode's stats, its Fz at the end of each policy step in N, its lateral ripple)."""
     env.reset(seed=seed)
+    SAMPLES.clear()
     fz = []
     while True:
         obs, _, term, trunc, info = env.step(action)
         fz.append(float(obs["observation"][8]) * env.cfg.force_limit_n)
         if term or trunc:
-            return info["episode_stats"], np.asarray(fz)
+            return info["episode_stats"], np.asarray(fz), lateral_ripple_n(SAMPLES)
 
 
 def main() -> None:
@@ -65,6 +101,7 @@ def main() -> None:
     seeds = [int(s) for s in a.seeds.split(",")]
     actions = [(s, _action(s)) for s in a.actions.split(",")]
     tpqs = [int(t) for t in a.ticks_per_query.split(",")]
+    _record_samples()
     kw: dict = {"one_peg": a.one_peg}
     adm = AdmittanceConfig()
     if a.damping_min is not None:
@@ -94,13 +131,15 @@ def main() -> None:
             envs[f"daemon, {n} tick{'s' if n > 1 else ''}/query"] = e
         res: dict[str, list[dict]] = {k: [] for k in envs}
         traces: dict[str, list[np.ndarray]] = {k: [] for k in envs}
+        ripple: dict[str, list[float]] = {k: [] for k in envs}
         t0 = time.perf_counter()
         for seed in seeds:
             for text, act in actions:
                 for name, env in envs.items():
-                    s, fz = episode(env, seed, act)
+                    s, fz, rip = episode(env, seed, act)
                     res[name].append(s)
                     traces[name].append(fz)
+                    ripple[name].append(rip)
                     print(f"  seed {seed} action {text:>5s}  {name:24s} steps {s['steps']:3.0f} "
                           f"{'FAILED ' if s['failure'] else 'success' if s['success'] else 'neither'} "
                           f"peak |F| {s['peak_f_n']:6.1f} N  peak |T| {s['peak_t_nm']:5.2f} N*m  "
@@ -126,6 +165,10 @@ def main() -> None:
                 r = np.concatenate(rest) if rest else np.zeros(1)
                 extra += (f"; Fz per step off by at most {max(first):.1f} N in steps 1-10, then "
                           f"mean {r.mean():.2f} N, at most {r.max():.1f} N")
+            per_tick = name == "in process" or name.startswith("daemon, 1 tick/")
+            rip = [r for r in ripple[name] if np.isfinite(r)]
+            if per_tick and rip:
+                extra += f"; lateral ripple in contact median {np.median(rip):.2f} N (max {max(rip):.2f})"
             print(f"  {name:24s} failures {fails}/{len(rs)}, successes {succ}/{len(rs)}{extra}")
     finally:
         for env in reversed(list(envs.values())):
