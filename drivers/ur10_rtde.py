@@ -185,10 +185,10 @@ class Ur10RtdeArm(Arm):
                               if self.config.watchdog_min_frequency_hz > 0.0 else math.inf)
         self._last_kick = -math.inf
         self._last_stamp: tuple[float, float] | None = None  # (controller timestamp, monotonic when it changed)
-        self._recovering = False
         self._link_lock = threading.Lock()
-        """Held by a reset (its thread) for its whole run, and around the loop thread's own
-        watchdog, stop and protective-stop calls: ur_rtde's interfaces are not thread-safe."""
+        """Held by a reset or recover() (its thread) for its whole run, and around the loop
+        thread's own watchdog, stop and protective-stop calls: ur_rtde's interfaces are not
+        thread-safe. The loop thread never waits for it: it skips or refuses."""
         self._watchdog_armed = False
         self.watchdog_kicks = 0
         self._T_tool0_tcp = _pose_matrix(list(self.config.tcp_offset))
@@ -251,7 +251,7 @@ class Ur10RtdeArm(Arm):
         finds the control script running, then kick it at four times its minimum rate (a no-op
         in between). Never raises: a read must not fail because of the watchdog."""
         ctl = self._ctl
-        if ctl is None or self._recovering or self._kick_every_s == math.inf:
+        if ctl is None or self._kick_every_s == math.inf:
             return
         now = time.monotonic()
         if self._watchdog_armed and now - self._last_kick < self._kick_every_s:
@@ -458,7 +458,7 @@ class Ur10RtdeArm(Arm):
         stopped anyway) NotConnectedError."""
         self._require_readable()
         a = check_positive("decel_rad_s2", decel_rad_s2)
-        if self._recovering or not self._link_lock.acquire(blocking=False):
+        if not self._link_lock.acquire(blocking=False):
             raise NotConnectedError(f"{self.name}: stop: a reset owns the control link")
         try:
             ctl = self._ctl
@@ -481,7 +481,7 @@ class Ur10RtdeArm(Arm):
         :class:`~pdlor.sim_hardware.devices.SimArm`. Without a control link (inactive, or the
         controller gone) the arm cannot be commanded anyway: NotConnectedError."""
         self._require_readable()
-        if self._recovering or not self._link_lock.acquire(blocking=False):
+        if not self._link_lock.acquire(blocking=False):
             # a reset is re-establishing the link (its thread owns it); the daemon's reset
             # ends by stopping the arm again when the cause persists
             raise NotConnectedError(f"{self.name}: protective stop ({reason}): a reset owns the control link")
@@ -506,11 +506,6 @@ class Ur10RtdeArm(Arm):
         (ur_rtde's interface is not thread-safe: a read arming the new link's watchdog while
         setTcp waited for the controller hung the reset for good)."""
         with self._link_lock:
-            self._reset_locked()
-
-    def _reset_locked(self) -> None:
-        self._recovering = True
-        try:
             if self._rx is None or not self._rx.isConnected():
                 self._reconnect()
             if self._receiver().isProtectiveStopped():
@@ -521,8 +516,6 @@ class Ur10RtdeArm(Arm):
             if self.lifecycle is Lifecycle.ACTIVE and ctl is not None and ctl.isConnected() \
                     and not ctl.isProgramRunning():
                 self._restart_script()
-        finally:
-            self._recovering = False
 
     def _reconnect(self) -> None:
         """The RTDE link is gone (the controller restarted, a cable): ur_rtde does not reconnect
@@ -546,12 +539,8 @@ class Ur10RtdeArm(Arm):
         """After a protective stop: unlock it through the dashboard and restart the control
         script. Raises SafetyStop if the controller refuses (e.g. within 5 s of the stop)."""
         self._require_active("recover")
-        with self._link_lock:
-            self._recovering = True  # the loop's reads keep off the control link meanwhile
-            try:
-                self._recover()
-            finally:
-                self._recovering = False
+        with self._link_lock:  # the loop's reads keep off the control link meanwhile
+            self._recover()
 
     def _recover(self) -> None:
         import dashboard_client

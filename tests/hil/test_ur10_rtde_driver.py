@@ -189,9 +189,9 @@ def _reset_running_in_a_thread(arm: Ur10RtdeArm):  # noqa: ANN202 - (Thread, lis
     t = threading.Thread(target=reset, daemon=True)
     t.start()
     t_end = time.monotonic() + 2.0
-    while not arm._recovering and t.is_alive() and time.monotonic() < t_end:
+    while not arm._link_lock.locked() and t.is_alive() and time.monotonic() < t_end:
         pass
-    assert arm._recovering, "the reset was not seen running"
+    assert arm._link_lock.locked(), "the reset was not seen running"  # (nothing else reads here)
     return t, errors
 
 
