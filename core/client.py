@@ -57,6 +57,7 @@ _ERROR_TYPES: dict[int, type[PdlorError]] = {
     m.ErrorCode.WRONG_CLOCK_MODE: LifecycleError,
     m.ErrorCode.REJECTED: LimitViolation,
     m.ErrorCode.INTERNAL: PdlorError,
+    m.ErrorCode.TIMEOUT: DeviceTimeoutError,
 }
 
 
@@ -99,6 +100,8 @@ class RobotClient:
         if not (math.isfinite(self.timeout_s) and 0.0 < self.timeout_s <= 3600.0):
             raise ConfigError(f"timeout_s must be in (0, 3600] s, got {timeout_s!r} (NaN or inf would wait for ever)")
         self.keys = m.keys(robot_id)
+        self._step_timeout_s = max(self.timeout_s, 30.0)
+        """How long ``step`` waits when not told (a step is ticks of physics, not a message)."""
         self._shm = shared_memory
         self._session: Any = None
         self._decls: list[Any] = []
@@ -190,7 +193,7 @@ class RobotClient:
             self._pubs[t] = s.declare_publisher(
                 f"{k.prefix}/{suffix}", express=True, congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.INTERACTIVE_HIGH)
-        self._querier = s.declare_querier(k.step, timeout=max(self.timeout_s, 30.0),
+        self._querier = s.declare_querier(k.step, timeout=self._step_timeout_s,
                                           consolidation=zenoh.ConsolidationMode.NONE)
 
     def close(self) -> None:
@@ -646,7 +649,11 @@ class RobotClient:
              timeout_s: float | None = None) -> m.StepReply:
         """Lockstep: advance ``n_ticks`` control ticks (after applying ``command``) and return
         the state after them. Raises LifecycleError on a realtime daemon, LimitViolation when
-        the command was rejected (nothing stepped then)."""
+        the command was rejected (nothing stepped then), DeviceTimeoutError when no reply came
+        within ``timeout_s`` (default: the client's ``timeout_s``, at least 30 s). The request
+        carries that timeout: the daemon stops a step it has served that long (the ticks run
+        so far stay run; the next step goes on from there), so a step nobody waits for does not
+        hold the world for minutes."""
         self._require_open()
         if isinstance(n_ticks, bool) or not isinstance(n_ticks, numbers.Integral) \
                 or not 1 <= n_ticks <= m.MAX_STEP_TICKS:
@@ -659,8 +666,11 @@ class RobotClient:
             self.subscribe_camera()  # before the request: the frame is published with the reply
         if command is not None:
             command = dataclasses.replace(command, seq=self._next_seq())
+        # The request carries how long this call waits, so the daemon stops a step nobody waits
+        # for any more instead of running it to its end (minutes for 1e6 ticks).
         req = m.StepRequest(int(n_ticks), command, time.monotonic(), self._next_seq(),
-                            m.FLAG_RENDER if render else 0).encode()
+                            m.FLAG_RENDER if render else 0,
+                            self._step_timeout_s if timeout_s is None else timeout_s).encode()
         if timeout_s is None:
             replies = self._querier.get(payload=req)
         else:

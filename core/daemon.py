@@ -406,6 +406,8 @@ class LockstepStats:
         self.ticks_s = 0.0
         self.serve_s = 0.0
         self.reply_s = 0.0
+        self.cut_short = 0
+        """Steps stopped at their request's timeout (its client had given up)."""
 
     def served(self, is_reset: bool, n_ticks: int, waited_s: float, spinning: bool, ticks_s: float,
                serve_s: float) -> None:
@@ -431,13 +433,14 @@ class LockstepStats:
         per = (lambda x: round(x / n * 1e6, 1)) if n else (lambda x: None)
         return {
             "requests": self.requests, "resets": self.resets, "ticks": self.ticks,
-            "taken_spinning": self.taken_spinning,
+            "taken_spinning": self.taken_spinning, "cut_short": self.cut_short,
             "waited_s": self.waited_s, "ticks_s": self.ticks_s, "serve_s": self.serve_s, "reply_s": self.reply_s,
             "per_request_us": {"waited": per(self.waited_s), "ticks": per(self.ticks_s),
                                "serve_other": per(self.serve_s - self.ticks_s), "reply": per(self.reply_s)},
             "tick_us": round(self.ticks_s / self.ticks * 1e6, 1) if self.ticks else None,
             "note": "step and reset requests; waited: idle between the previous reply and taking the "
                     "request from Zenoh's FIFO; taken_spinning: taken while busy-waiting (lockstep_spin_s); "
+                    "cut_short: steps stopped when their request's timeout passed; "
                     "ticks: the control ticks (with lockstep_camera = cadence, their renders); "
                     "serve_other: decoding, the request's command, a render on request, a reset, building "
                     "the reply; reply: query.reply and its final",
@@ -1162,14 +1165,26 @@ class Daemon:
         every = self.cfg.lockstep_publish == "tick"
         last = req.n_ticks - 1
         stopping = self._stop.is_set
+        clock = time.monotonic
         with self._world_lock:
-            t0 = time.monotonic()
+            t0 = clock()
+            # The client's wait, counted from here (the time the request queued is not known):
+            # past it nobody reads the reply, and the steps queued behind wait for nothing.
+            deadline = t0 + req.timeout_s if req.timeout_s > 0.0 else math.inf
             for i in range(req.n_ticks):
                 if stopping():  # SIGTERM / Ctrl-C in a long step (1e6 ticks: minutes)
-                    self._served_ticks = (i, time.monotonic() - t0)
+                    self._served_ticks = (i, clock() - t0)
                     log.info("step of %d ticks cut short after %d: shutting down", req.n_ticks, i)
                     return m.ErrorReply(m.ErrorCode.INTERNAL,
                                         f"daemon shutting down: stepped {i} of {req.n_ticks} ticks").encode()
+                if clock() > deadline:
+                    self._served_ticks = (i, clock() - t0)
+                    self.lockstep_stats.cut_short += 1
+                    log.warning("step of %d ticks cut short after %d: its client's timeout of %g s passed",
+                                req.n_ticks, i, req.timeout_s)
+                    return m.ErrorReply(m.ErrorCode.TIMEOUT,
+                                        f"the request's timeout of {req.timeout_s:g} s passed: stepped {i} of "
+                                        f"{req.n_ticks} ticks (the world stays where they left it)").encode()
                 loop.tick(feed_watchdog=True, publish=every or i == last)
                 if cadence and hw.clock.now_s() >= self._next_render_sim_t:
                     # The next frame one period after this one was due, not after now (frames

@@ -42,7 +42,7 @@ import numpy as np
 
 from pdlor.errors import ConfigError, ProtocolError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAGIC = b"PDLR"
 HEADER = struct.Struct("<4sBBHIId")
 HEADER_SIZE = HEADER.size  # 24
@@ -117,6 +117,7 @@ class ErrorCode(enum.IntEnum):
     WRONG_CLOCK_MODE = 2
     REJECTED = 3
     INTERNAL = 4
+    TIMEOUT = 5
 
 
 # Frames that travel as a u8 code.
@@ -897,14 +898,19 @@ class CommandAck(Message):
 
 # ---------------------------------------------------------------------------- queries
 
-_STEP_REQ = struct.Struct("<I")
+_STEP_REQ = struct.Struct("<Id")
+MAX_STEP_TIMEOUT_S = 86400.0
+"""A step request's deadline is at most a day (0: none)."""
 
 
 @dataclass(frozen=True)
 class StepRequest(Message):
-    """``step`` query payload (lockstep only). Body ``<I`` (4 B): n_ticks (1..1e6), then
-    optionally one complete command message (header and body) applied before the first tick.
-    Header flag FLAG_RENDER: render and publish a camera frame after the step."""
+    """``step`` query payload (lockstep only). Body ``<I d`` (12 B): n_ticks (1..1e6) and
+    timeout_s, then optionally one complete command message (header and body) applied before
+    the first tick. ``timeout_s`` is how long the client waits for the reply (0 < t <= 1 day;
+    0: no deadline): the daemon cuts the step short once it has served the request that long,
+    since nobody is waiting for the reply any more. Header flag FLAG_RENDER: render and publish
+    a camera frame after the step."""
 
     TYPE = MsgType.STEP_REQUEST
     n_ticks: int = 1
@@ -912,19 +918,23 @@ class StepRequest(Message):
     stamp_s: float = 0.0
     seq: int = 0
     flags: int = 0
+    timeout_s: float = 0.0
 
     def _body(self) -> bytes:
         if self.command is not None and self.command.TYPE not in COMMAND_KEY_TYPES.values():
             raise ProtocolError(f"step: {self.command.TYPE.name} is not a command")
-        return _STEP_REQ.pack(self.n_ticks) + (self.command.encode() if self.command is not None else b"")
+        _check_step_timeout(self.timeout_s)
+        return _STEP_REQ.pack(self.n_ticks, self.timeout_s) \
+            + (self.command.encode() if self.command is not None else b"")
 
     @classmethod
     def _from_body(cls, body: memoryview, h: Header) -> StepRequest:
         if len(body) < _STEP_REQ.size:
             raise ProtocolError(f"step: body is {len(body)} bytes, at least {_STEP_REQ.size}")
-        (n,) = _STEP_REQ.unpack_from(body)
+        n, timeout_s = _STEP_REQ.unpack_from(body)
         if not 1 <= n <= MAX_STEP_TICKS:
             raise ProtocolError(f"step: n_ticks {n} outside 1..{MAX_STEP_TICKS}")
+        _check_step_timeout(timeout_s)
         cmd = None
         if len(body) > _STEP_REQ.size:
             # The embedded type is checked before its body is decoded: a step nested in a step
@@ -937,7 +947,12 @@ class StepRequest(Message):
                 raise ProtocolError("step: bytes after the embedded command")
             if cmd.TYPE not in COMMAND_KEY_TYPES.values():
                 raise ProtocolError(f"step: embedded {cmd.TYPE.name} is not a command")
-        return cls(n, cmd, h.stamp_s, h.seq, h.flags)
+        return cls(n, cmd, h.stamp_s, h.seq, h.flags, timeout_s)
+
+
+def _check_step_timeout(t: float) -> None:
+    if not (t == 0.0 or 0.0 < t <= MAX_STEP_TIMEOUT_S):  # NaN fails both
+        raise ProtocolError(f"step: timeout_s {t!r} is neither 0 (no deadline) nor in (0, {MAX_STEP_TIMEOUT_S:g}] s")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,8 @@ import time
 import numpy as np
 import pytest
 
+from pdlor import messages as m
+
 pytestmark = pytest.mark.hil
 
 
@@ -34,7 +36,7 @@ def test_client_cli_info_state_move(rt_daemon) -> None:
     r = _pdlor(*base, "info")
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
-    assert info["robot_id"] == rt_daemon.robot_id and info["schema_version"] == 1
+    assert info["robot_id"] == rt_daemon.robot_id and info["schema_version"] == m.SCHEMA_VERSION
     r = _pdlor(*base, "state")
     assert r.returncode == 0 and "q_rad" in r.stdout and "wrench_ctrl" in r.stdout
     q_before = np.array([float(x) for x in r.stdout.split("q_rad")[1].split("[")[1].split("]")[0].split(",")])

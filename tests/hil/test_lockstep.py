@@ -395,6 +395,29 @@ def test_sigterm_during_a_long_step_stops_the_daemon_at_once(daemon_factory) -> 
     assert "cut short" in d.log()
 
 
+def test_a_step_whose_client_gave_up_stops_at_its_timeout(ls_daemon) -> None:
+    """A step of a million ticks takes minutes. Its client waits 1 s: the daemon stops it
+    then, instead of serving it to its end while every later step queues behind it; the ticks
+    that ran stay run, and the next step goes on from there at once."""
+    from pdlor.errors import DeviceTimeoutError
+
+    with ls_daemon.client() as c:
+        start = c.step(1).arm.tick
+        before = c.info()["lockstep"]["cut_short"]
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeoutError):
+            c.step(m.MAX_STEP_TICKS, timeout_s=1.0)
+        t1 = time.monotonic()
+        r = c.step(1, timeout_s=20.0)
+        took = time.monotonic() - t1
+        assert t1 - t0 < 5.0
+        assert took < 5.0, f"the next step waited {took:.1f} s behind the abandoned one"
+        # some ticks of the abandoned step ran (>= 100 in 1 s on any machine), far from all
+        assert start + 100 < r.arm.tick < start + m.MAX_STEP_TICKS // 10
+        assert c.info()["lockstep"]["cut_short"] == before + 1
+    assert "cut short" in ls_daemon.log() and "timeout of 1 s passed" in ls_daemon.log()
+
+
 def test_the_sim_daemon_compensates_the_simulated_tools_weight(daemon_factory) -> None:
     """Its pipeline had no payload: tilting the tool by 1.2 rad read as 4.7 N of external
     force in the compensated wrench (which the admittance follows and the force limit counts)."""

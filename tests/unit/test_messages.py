@@ -37,6 +37,7 @@ def _examples() -> list[m.Message]:
         m.CommandAck(int(m.MsgType.MOVE_POSE), False, 42, "unreachable"),
         m.StepRequest(50, m.ServoJoint(np.zeros(6)), flags=m.FLAG_RENDER),
         m.StepRequest(1),
+        m.StepRequest(10**6, timeout_s=30.0),
         m.ResetRequest(2, np.zeros(6), pose),
         m.StepReply(arm, wr, safety, 12.5),
         m.ErrorReply(m.ErrorCode.WRONG_CLOCK_MODE, "realtime"),
@@ -214,12 +215,26 @@ def test_a_step_nested_in_steps_is_refused_at_the_first_level():
     RecursionError instead of ProtocolError, and the daemon logged 3000-line tracebacks."""
     b = m.Stop(1.0).encode()
     for _ in range(500):
-        b = m.encode_header(m.MsgType.STEP_REQUEST, len(b) + 4) + struct.pack("<I", 1) + b
+        b = m.encode_header(m.MsgType.STEP_REQUEST, len(b) + 12) + struct.pack("<Id", 1, 0.0) + b
     with pytest.raises(ProtocolError, match="STEP_REQUEST is not a command"):
         m.decode(b)
     reply = m.encode_header(m.MsgType.STEP_REPLY, len(b)) + b
     with pytest.raises(ProtocolError, match="expected arm state"):
         m.decode(reply)
+
+
+def test_a_step_request_carries_its_timeout_and_refuses_one_that_is_not_a_wait():
+    """The daemon stops a step at its request's timeout; NaN would never stop it, a negative
+    or over-a-day one is no client's wait."""
+    assert m.decode(m.StepRequest(7, m.Stop(1.0), timeout_s=2.5).encode()).timeout_s == 2.5
+    assert m.decode(m.StepRequest(7).encode()).timeout_s == 0.0  # 0: no deadline
+    good = m.StepRequest(7, timeout_s=1.0).encode()
+    for bad in (float("nan"), float("inf"), -1.0, m.MAX_STEP_TIMEOUT_S * 2):
+        with pytest.raises(ProtocolError, match="timeout_s"):
+            m.StepRequest(7, timeout_s=bad).encode()
+        raw = good[:m.HEADER_SIZE] + struct.pack("<Id", 7, bad)
+        with pytest.raises(ProtocolError, match="timeout_s"):
+            m.decode(raw)
 
 
 def test_info_json_that_could_not_be_encoded_again_is_refused():
