@@ -2,13 +2,13 @@
 
 For every seed and fixed stiffness action: one whole episode (``max_episode_steps``, or until it
 ends) in process, and one through a spawned lockstep daemon (its simulated UR10 and F/T sensor,
-the contact cell hosted by its world) at each ``--ticks-per-query``. Prints each episode's
-steps, failure, success, peak |F| and |T| and mean |Fz| (``info["episode_stats"]``), then per
-backend: failures, the median and largest difference of peak |F| from in process, and the
-lateral ripple in contact: the RMS of the lateral force's deviation from its 32 ms moving mean
-over the 2 ms samples after the first contact (|Fz| > 2 N), median over the episodes (the
-samples the task's own checks see: every tick in process and at 1 tick per query; not reported
-at more ticks per query).
+the contact cell hosted by its world) for each ``--ticks-per-query``, each its own daemon (one
+client at a time steps a lockstep world). Prints each episode's steps, failure, success, peak
+|F| and |T| and mean |Fz| (``info["episode_stats"]``), then per backend: failures, the median
+and largest difference of peak |F| from in process, and the lateral ripple in contact: the RMS
+of the lateral force's deviation from its 32 ms moving mean over the 2 ms samples after the
+first contact (|Fz| > 2 N), median over the episodes (the samples the task's own checks see:
+every tick in process and at 1 tick per query; not reported at more ticks per query).
 
     .venv/bin/python bench/bench_env_backends.py [--task single-tool] [--one-peg] [--seeds 1,2,3]
         [--actions 0.3,0.5,0.8] [--ticks-per-query 1,10] [--arm-limits-scale 10]
@@ -122,12 +122,10 @@ def main() -> None:
           + (f"; arm limits x{a.arm_limits_scale:g}" if a.arm_limits_scale is not None else "")
           + (f"; daemon [sim] {a.daemon_sim}" if a.daemon_sim is not None else ""))
     envs = {"in process": ToolAssemblyEnv(a.task, **kw)}
-    first = None
     try:
         for n in tpqs:
-            e = ToolAssemblyEnv(a.task, backend="daemon", daemon_ticks_per_query=n,
-                                daemon_endpoint=None if first is None else first.backend.endpoint, **kw, **dkw)
-            first = first or e
+            # each its own daemon: one client at a time steps a lockstep world
+            e = ToolAssemblyEnv(a.task, backend="daemon", daemon_ticks_per_query=n, **kw, **dkw)
             envs[f"daemon, {n} tick{'s' if n > 1 else ''}/query"] = e
         res: dict[str, list[dict]] = {k: [] for k in envs}
         traces: dict[str, list[np.ndarray]] = {k: [] for k in envs}

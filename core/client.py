@@ -58,6 +58,7 @@ _ERROR_TYPES: dict[int, type[PdlorError]] = {
     m.ErrorCode.REJECTED: LimitViolation,
     m.ErrorCode.INTERNAL: PdlorError,
     m.ErrorCode.TIMEOUT: DeviceTimeoutError,
+    m.ErrorCode.HELD: LifecycleError,
 }
 
 
@@ -121,6 +122,9 @@ class RobotClient:
         # start keeps two clients' sequences apart (both started at 1, and one client's wait
         # took the other's ack: a valid move reported rejected, an invalid one accepted).
         self._seq = secrets.randbits(32)
+        self.client_id = secrets.randbits(64) or 1
+        """This client's id: its ``clients/<id>`` liveliness token and the id on its step and
+        reset requests (a lockstep daemon lets one client at a time hold its world)."""
         self._alive = False
         self._info: dict[str, Any] | None = None
         self._camera_subscribed = False
@@ -189,6 +193,8 @@ class RobotClient:
         self._decls.append(s.declare_subscriber(k.safety_event, self._on_safety))
         self._decls.append(s.declare_subscriber(k.cmd_ack, self._on_ack))
         self._decls.append(s.liveliness().declare_subscriber(k.alive, self._on_alive, history=True))
+        # Before any step or reset: the daemon sees this token before this client's first request.
+        self._decls.append(s.liveliness().declare_token(k.client_token(self.client_id)))
         for suffix, t in m.COMMAND_KEY_TYPES.items():
             self._pubs[t] = s.declare_publisher(
                 f"{k.prefix}/{suffix}", express=True, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -626,11 +632,11 @@ class RobotClient:
         if q_rad is not None and pose_b is not None:
             raise LimitViolation("give q_rad or pose_b, not both")
         if q_rad is not None:
-            req = m.ResetRequest(1, np.asarray(q_rad, dtype=np.float64))
+            req = m.ResetRequest(1, np.asarray(q_rad, dtype=np.float64), client_id=self.client_id)
         elif pose_b is not None:
-            req = m.ResetRequest(2, pose_b=_pose7(pose_b))
+            req = m.ResetRequest(2, pose_b=_pose7(pose_b), client_id=self.client_id)
         else:
-            req = m.ResetRequest(0)
+            req = m.ResetRequest(0, client_id=self.client_id)
         import zenoh
 
         for r in self._session.get(self.keys.reset, payload=req.encode(), timeout=_timeout(timeout_s),
@@ -670,7 +676,7 @@ class RobotClient:
         # for any more instead of running it to its end (minutes for 1e6 ticks).
         req = m.StepRequest(int(n_ticks), command, time.monotonic(), self._next_seq(),
                             m.FLAG_RENDER if render else 0,
-                            self._step_timeout_s if timeout_s is None else timeout_s).encode()
+                            self._step_timeout_s if timeout_s is None else timeout_s, self.client_id).encode()
         if timeout_s is None:
             replies = self._querier.get(payload=req)
         else:

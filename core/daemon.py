@@ -52,6 +52,7 @@ from pdlor.errors import ConfigError, DeviceNotAvailableError, PdlorError, Proto
 from pdlor.robot_loop import TICK_SECTIONS, ControlLoop, Hardware, LoopConfig, build_hardware
 from pdlor.thread_sched import CpuWakeLatency, ThreadSchedClock
 from pdlor.transport import DEFAULT_ENDPOINT, check_endpoint, open_session
+from pdlor.world_lease import WorldLease
 
 _yield_cpu: Callable[[], None] = getattr(os, "sched_yield", None) or (lambda: None)
 
@@ -466,6 +467,8 @@ class Daemon:
         self._stop = threading.Event()
         self._step_subs: list[Any] = []  # lockstep: the step and reset queryables' FIFOs
         self.lockstep_stats = LockstepStats()
+        self.lease = WorldLease()
+        """Lockstep: which client steps the world (the one whose token lives, see world_lease)."""
         self._served_ticks: tuple[int, float] = (0, 0.0)
         self._info_sub: Any = None
         self._camera_sub: Any = None
@@ -569,6 +572,8 @@ class Daemon:
                 self._step_subs = [s.declare_queryable(key, zenoh.handlers.FifoChannel(STEP_QUEUE_SIZE))
                                    for key in (k.step, k.reset)]
                 self._decls.extend(self._step_subs)
+                # One client at a time holds the world, for as long as its token lives.
+                self._decls.append(s.liveliness().declare_subscriber(k.clients, self._on_client_token, history=True))
             else:
                 self._decls.append(s.declare_queryable(k.step, self._on_step))
                 self._decls.append(s.declare_queryable(k.reset, self._on_reset))
@@ -814,6 +819,8 @@ class Daemon:
         out["loop"] = self.stats.summary()
         out["missed_ticks"] = self.misses.summary()
         out["lockstep"] = self.lockstep_stats.summary() if self.lockstep else None
+        if self.lockstep:
+            out["lockstep"]["world"] = self.lease.summary()
         sched = self._loop_sched
         out["loop_thread"] = sched.snapshot() if sched is not None else None
         out["loop_cpu"] = dict(self._loop_cpus) if self._loop_cpus is not None else {"requested": -1}
@@ -894,6 +901,27 @@ class Daemon:
             reply = m.ErrorReply(m.ErrorCode.INTERNAL, f"{type(e).__name__}: {e}").encode()
         query.reply(self.keys.reset, reply)
 
+    def _on_client_token(self, sample: Any) -> None:
+        """A client's liveliness token came or went (Zenoh's thread; a set update)."""
+        import zenoh
+
+        cid = self.keys.client_id_of(str(sample.key_expr))
+        if cid is None:
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.lease.client_left(cid)
+        else:
+            self.lease.client_appeared(cid)
+
+    def _admit(self, client_id: int, what: str) -> bytes | None:
+        """Lockstep: None when this client may step or reset the world (it holds it now), else
+        the encoded refusal (logged)."""
+        why = self.lease.admit(client_id, what)
+        if why is None:
+            return None
+        log.warning("%s", why)
+        return m.ErrorReply(m.ErrorCode.HELD, why).encode()
+
     def _decode_query(self, query: Any, name: str, msg_type: m.MsgType) -> m.Message | bytes:
         """The query's request message, or (malformed: counted) the encoded error reply."""
         assert self.loop is not None
@@ -912,6 +940,8 @@ class Daemon:
         if isinstance(req, bytes):
             return req
         assert isinstance(req, m.ResetRequest)
+        if self.lockstep and (refused := self._admit(req.client_id, "reset")) is not None:
+            return refused
         if hw.world is None:
             return m.ErrorReply(m.ErrorCode.REJECTED, "reset needs simulated hardware").encode()
         q: np.ndarray | None = None
@@ -1155,6 +1185,8 @@ class Daemon:
         if isinstance(req, bytes):
             return req
         assert isinstance(req, m.StepRequest)
+        if (refused := self._admit(req.client_id, "step")) is not None:
+            return refused
         if req.command is not None:
             key = self.keys.command_key(req.command.TYPE)[len(self.keys.prefix) + 1:]
             ok, reason = loop.apply(key, req.command, hw.clock.now_s())

@@ -118,6 +118,7 @@ class ErrorCode(enum.IntEnum):
     REJECTED = 3
     INTERNAL = 4
     TIMEOUT = 5
+    HELD = 6
 
 
 # Frames that travel as a u8 code.
@@ -184,6 +185,9 @@ class KeySpec:
 
 KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("alive", "alive", "liveliness", "daemon->client", "while running", "liveliness token, no payload"),
+    KeySpec("clients", "clients/*", "liveliness", "client->daemon", "while connected",
+            "liveliness token pdlor/<robot>/clients/<client id: 16 hex digits>, no payload (a lockstep daemon "
+            "lets the client that steps it hold its world while this token lives)"),
     KeySpec("info", "info", "query", "client<->daemon", "on request", "request: empty; reply: INFO (header + JSON)"),
     KeySpec("step", "step", "query", "client<->daemon", "on request (lockstep only)", "request: STEP_REQUEST; reply: STEP_REPLY or ERROR_REPLY"),
     KeySpec("reset", "reset", "query", "client<->daemon", "on request (simulation only)", "request: RESET_REQUEST; reply: STEP_REPLY or ERROR_REPLY"),
@@ -233,6 +237,13 @@ def check_robot_id(robot_id: str, what: str = "robot id") -> str:
     return robot_id
 
 
+def check_client_id(client_id: int) -> int:
+    """A client id: an integer in 1..2**64-1 (0 means no client on the wire)."""
+    if isinstance(client_id, bool) or not isinstance(client_id, int) or not 0 < client_id < 2**64:
+        raise ConfigError(f"client id {client_id!r} must be an integer in 1..2**64-1")
+    return client_id
+
+
 @dataclass(frozen=True)
 class KeySpace:
     """All key expressions of one robot: ``pdlor/<robot_id>/<suffix>``."""
@@ -248,6 +259,7 @@ class KeySpace:
 
     # Declared for type checkers; filled in __post_init__ from KEY_TABLE.
     alive: str = field(init=False, default="")
+    clients: str = field(init=False, default="")
     info: str = field(init=False, default="")
     step: str = field(init=False, default="")
     reset: str = field(init=False, default="")
@@ -270,6 +282,20 @@ class KeySpace:
     cmd_controller: str = field(init=False, default="")
     cmd_reset_protective_stop: str = field(init=False, default="")
     cmd_emergency_stop: str = field(init=False, default="")
+
+    def client_token(self, client_id: int) -> str:
+        """``pdlor/<robot>/clients/<client id, 16 hex digits>``: a client's liveliness token."""
+        return f"{self.prefix}/clients/{check_client_id(client_id):016x}"
+
+    def client_id_of(self, key_expr: str) -> int | None:
+        """The client id of a ``clients/*`` token key; None for any other key."""
+        p = self.prefix + "/clients/"
+        if not key_expr.startswith(p) or len(key_expr) != len(p) + 16:
+            return None
+        try:
+            return int(key_expr[len(p):], 16) or None
+        except ValueError:
+            return None
 
     def internal_camera_key(self, leaf: str) -> str:
         """``pdlor/<robot>/internal/camera/<leaf>``, leaf = color | depth | intrinsics."""
@@ -898,19 +924,21 @@ class CommandAck(Message):
 
 # ---------------------------------------------------------------------------- queries
 
-_STEP_REQ = struct.Struct("<Id")
+_STEP_REQ = struct.Struct("<IdQ")
 MAX_STEP_TIMEOUT_S = 86400.0
 """A step request's deadline is at most a day (0: none)."""
 
 
 @dataclass(frozen=True)
 class StepRequest(Message):
-    """``step`` query payload (lockstep only). Body ``<I d`` (12 B): n_ticks (1..1e6) and
-    timeout_s, then optionally one complete command message (header and body) applied before
-    the first tick. ``timeout_s`` is how long the client waits for the reply (0 < t <= 1 day;
-    0: no deadline): the daemon cuts the step short once it has served the request that long,
-    since nobody is waiting for the reply any more. Header flag FLAG_RENDER: render and publish
-    a camera frame after the step."""
+    """``step`` query payload (lockstep only). Body ``<I d Q`` (20 B): n_ticks (1..1e6),
+    timeout_s and client_id, then optionally one complete command message (header and body)
+    applied before the first tick. ``timeout_s`` is how long the client waits for the reply
+    (0 < t <= 1 day; 0: no deadline): the daemon cuts the step short once it has served the
+    request that long, since nobody is waiting for the reply any more. ``client_id``: the
+    asking client's id (its ``clients/<id>`` liveliness token), 0 for none; the daemon lets one
+    client at a time step its world. Header flag FLAG_RENDER: render and publish a camera frame
+    after the step."""
 
     TYPE = MsgType.STEP_REQUEST
     n_ticks: int = 1
@@ -919,19 +947,20 @@ class StepRequest(Message):
     seq: int = 0
     flags: int = 0
     timeout_s: float = 0.0
+    client_id: int = 0
 
     def _body(self) -> bytes:
         if self.command is not None and self.command.TYPE not in COMMAND_KEY_TYPES.values():
             raise ProtocolError(f"step: {self.command.TYPE.name} is not a command")
         _check_step_timeout(self.timeout_s)
-        return _STEP_REQ.pack(self.n_ticks, self.timeout_s) \
+        return _STEP_REQ.pack(self.n_ticks, self.timeout_s, self.client_id) \
             + (self.command.encode() if self.command is not None else b"")
 
     @classmethod
     def _from_body(cls, body: memoryview, h: Header) -> StepRequest:
         if len(body) < _STEP_REQ.size:
             raise ProtocolError(f"step: body is {len(body)} bytes, at least {_STEP_REQ.size}")
-        n, timeout_s = _STEP_REQ.unpack_from(body)
+        n, timeout_s, client_id = _STEP_REQ.unpack_from(body)
         if not 1 <= n <= MAX_STEP_TICKS:
             raise ProtocolError(f"step: n_ticks {n} outside 1..{MAX_STEP_TICKS}")
         _check_step_timeout(timeout_s)
@@ -947,7 +976,7 @@ class StepRequest(Message):
                 raise ProtocolError("step: bytes after the embedded command")
             if cmd.TYPE not in COMMAND_KEY_TYPES.values():
                 raise ProtocolError(f"step: embedded {cmd.TYPE.name} is not a command")
-        return cls(n, cmd, h.stamp_s, h.seq, h.flags, timeout_s)
+        return cls(n, cmd, h.stamp_s, h.seq, h.flags, timeout_s, client_id)
 
 
 def _check_step_timeout(t: float) -> None:
@@ -991,7 +1020,7 @@ class StepReply(Message):
         return cls(arm, wrench, safety, h.stamp_s, h.seq, h.flags)
 
 
-_RESET = struct.Struct("<B6d7d")
+_RESET = struct.Struct("<B6d7dQ")
 
 
 @dataclass(frozen=True, eq=False)
@@ -999,7 +1028,9 @@ class ResetRequest(Message):
     """``reset`` query payload (simulated hardware only): put the world back to its initial
     state (tools on the rack, arm at rest, stops cleared when their cause is gone) with the arm
     at: ``mode`` 0 the configured home, 1 ``q_rad``, 2 tool0 at ``pose_b`` (T_base_tool0, IK
-    from home). Body ``<B 6d 7d`` (105 B). Reply: STEP_REPLY (the state after the reset)."""
+    from home), by the client ``client_id`` (0: none; a lockstep daemon lets one client at a
+    time reset and step its world). Body ``<B 6d 7d Q`` (113 B). Reply: STEP_REPLY (the state
+    after the reset)."""
 
     TYPE = MsgType.RESET_REQUEST
     mode: int = 0
@@ -1008,9 +1039,11 @@ class ResetRequest(Message):
     stamp_s: float = 0.0
     seq: int = 0
     flags: int = 0
+    client_id: int = 0
 
     def _body(self) -> bytes:
-        return _RESET.pack(int(self.mode), *_vec("q_rad", self.q_rad, 6), *_vec("pose_b", self.pose_b, 7))
+        return _RESET.pack(int(self.mode), *_vec("q_rad", self.q_rad, 6), *_vec("pose_b", self.pose_b, 7),
+                           self.client_id)
 
     @classmethod
     def _from_body(cls, body: memoryview, h: Header) -> ResetRequest:
@@ -1018,10 +1051,10 @@ class ResetRequest(Message):
         v = _RESET.unpack(body)
         if v[0] not in (0, 1, 2):
             raise ProtocolError(f"reset: unknown mode {v[0]}")
-        a = _finite("reset", np.array(v[1:]))
+        a = _finite("reset", np.array(v[1:14]))
         if v[0] == 2:
             _check_quaternion("reset", a[9:13])
-        return cls(v[0], a[:6], a[6:], h.stamp_s, h.seq, h.flags)
+        return cls(v[0], a[:6], a[6:], h.stamp_s, h.seq, h.flags, v[14])
 
 
 _ERR = struct.Struct("<B")

@@ -92,37 +92,74 @@ def test_info_accounts_for_each_step_request(ls_daemon) -> None:
     assert r["serve_s"] > b["serve_s"]
 
 
-def test_two_clients_stepping_at_once_are_served_one_request_at_a_time(ls_daemon) -> None:
-    """Step queries from two clients interleave in the daemon's FIFO and are served whole, one
-    after the other: every reply ends on its own tick, each client's ticks only grow, and the
-    ticks add up."""
-    import threading
+def test_one_client_at_a_time_holds_the_lockstep_world(ls_daemon) -> None:
+    """Two learners stepping one daemon interleaved their episodes without an error anywhere.
+    Now the first client that steps holds the world while it is connected: another client's
+    steps and resets are refused (and step nothing), its reads are not; once the holder closes,
+    the other takes the world over at once."""
+    from pdlor.errors import LifecycleError
 
-    with ls_daemon.client() as c0:
+    with ls_daemon.client() as c0, ls_daemon.client() as c1:
         start = c0.step(1).arm.tick
-    ends: dict[int, list[int]] = {0: [], 1: []}
-    errors: list[BaseException] = []
+        held = f"held by client {c0.client_id:016x}"
+        with pytest.raises(LifecycleError, match=held):
+            c1.step(4)
+        with pytest.raises(LifecycleError, match=held):
+            c1.reset_world()
+        assert c0.step(4).arm.tick == start + 4  # nothing of c1's ran
+        assert c1.info()["robot_id"] == ls_daemon.robot_id  # reads are not gated
+        world = c1.info()["lockstep"]["world"]
+        assert world["holder"] == f"{c0.client_id:016x}" and world["holder_connected"]
+        refused, handovers = world["refused"], world["handovers"]
+        assert refused >= 2
+        c0.close()
+        t = time.monotonic()
+        assert c1.step(1).arm.tick == start + 5
+        assert time.monotonic() - t < 2.0
+        world = c1.info()["lockstep"]["world"]
+        assert world["holder"] == f"{c1.client_id:016x}"
+        assert world["handovers"] == handovers + 1 and world["refused"] == refused
+    assert "the lockstep world is held by client" in ls_daemon.log()
 
-    def worker(i: int) -> None:
-        try:
-            with ls_daemon.client() as c:
-                for _ in range(25):
-                    ends[i].append(c.step(4).arm.tick)
-        except BaseException as e:  # noqa: BLE001 - reported below
-            errors.append(e)
 
-    threads = [threading.Thread(target=worker, args=(i,)) for i in (0, 1)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=60.0)
-    assert not errors, errors
-    assert all(len(v) == 25 for v in ends.values())
-    for v in ends.values():
-        assert all(b > a for a, b in zip(v, v[1:], strict=False))
-    every = sorted(ends[0] + ends[1])
-    assert len(set(every)) == 50 and all((t - start) % 4 == 0 for t in every)
-    assert every[-1] == start + 200
+@pytest.mark.slow
+def test_a_killed_holder_releases_the_world(ls_daemon) -> None:
+    """A learner that dies without closing its client (SIGKILL) holds the world no more once
+    Zenoh notices its session is gone (its TCP connection closed with the process)."""
+    import subprocess
+    import sys
+
+    from pdlor.errors import LifecycleError
+
+    code = ("import time\n"
+            "from pdlor.client import RobotClient\n"
+            f"c = RobotClient.connect({ls_daemon.robot_id!r}, [{ls_daemon.endpoint!r}])\n"
+            "c.step(1)\n"
+            "print(f'{c.client_id:016x}', flush=True)\n"
+            "time.sleep(120)\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        holder = p.stdout.readline().strip()
+        assert len(holder) == 16, holder
+        with ls_daemon.client() as c:
+            with pytest.raises(LifecycleError, match=f"held by client {holder}"):
+                c.step(1)
+            p.kill()
+            p.wait(10.0)
+            t = time.monotonic()
+            while True:
+                try:
+                    c.step(1)
+                    break
+                except LifecycleError:
+                    assert time.monotonic() - t < 15.0, "the dead client still holds the world"
+                    time.sleep(0.1)
+            took = time.monotonic() - t
+            assert c.info()["lockstep"]["world"]["holder"] == f"{c.client_id:016x}"
+            print(f"world released {took:.2f} s after the kill")
+    finally:
+        p.kill()
+        p.wait(10.0)
 
 
 def test_without_busy_waiting_requests_are_polled_and_the_wake_request_is_held(daemon_factory) -> None:

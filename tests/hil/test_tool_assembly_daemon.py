@@ -95,7 +95,11 @@ def test_aligned_episode_inserts_through_the_daemon(denv):
     """No hand-off error, fixed low stiffness: the pegs go in; success comes from the daemon's
     joint state (FK peg depths), not from anything the env sets itself."""
     cfg = denv.cfg
-    e = ToolAssemblyEnv(task="single-tool", backend="daemon", daemon_endpoint=denv.backend.endpoint,
+    # A daemon someone else started: one client at a time steps a lockstep world, so the env
+    # that spawned it lets go of it (closes its client) and this one attaches to it.
+    host = ToolAssemblyEnv(task="single-tool", backend="daemon")
+    host.backend.robot.close()
+    e = ToolAssemblyEnv(task="single-tool", backend="daemon", daemon_endpoint=host.backend.endpoint,
                         handoff_position_error_m=0.0, handoff_orientation_error_rad=0.0)
     try:
         assert e.backend.proc is None  # the running daemon is reused, not spawned
@@ -109,6 +113,7 @@ def test_aligned_episode_inserts_through_the_daemon(denv):
         assert r == 0.0  # in the goal region
     finally:
         e.close()
+        host.close()
 
 
 def test_seeded_episode_matches_in_process(denv):
@@ -175,18 +180,22 @@ def test_face_contact_through_the_daemon_does_not_depend_on_the_query_cadence():
         _, fz_a, _, _ = _run(inproc, 1, mid, N)
     finally:
         inproc.close()
+    assert np.min(fz_a) < -25.0  # pressing on the face, the force built up
+
+    def check(env: ToolAssemblyEnv) -> None:
+        _, fz_b, _, infos = _run(env, 1, mid, N)
+        assert len(fz_b) == N and not infos[-1][3]["failure"], env.backend.ticks_per_query
+        # after the first impact: the same smooth build-up, no limit cycle
+        assert np.max(np.abs(fz_a[10:] - fz_b[10:])) < 3.0, (env.backend.ticks_per_query, np.round(fz_a - fz_b, 1))
+
     d1 = ToolAssemblyEnv(task="single-tool", backend="daemon", one_peg=True)
     try:
+        check(d1)
+        d1.backend.robot.close()  # one client at a time steps the world: d10 takes it over
         d10 = ToolAssemblyEnv(task="single-tool", backend="daemon", one_peg=True,
                               daemon_endpoint=d1.backend.endpoint, daemon_ticks_per_query=10)
         try:
-            for env in (d1, d10):
-                _, fz_b, _, infos = _run(env, 1, mid, N)
-                assert len(fz_b) == N and not infos[-1][3]["failure"], env.backend.ticks_per_query
-                assert np.min(fz_a) < -25.0  # pressing on the face, the force built up
-                # after the first impact: the same smooth build-up, no limit cycle
-                assert np.max(np.abs(fz_a[10:] - fz_b[10:])) < 3.0, (env.backend.ticks_per_query,
-                                                                     np.round(fz_a - fz_b, 1))
+            check(d10)
         finally:
             d10.close()
     finally:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pdlor import messages as m
-from pdlor.errors import ProtocolError
+from pdlor.errors import ConfigError, ProtocolError
 
 
 def _examples() -> list[m.Message]:
@@ -37,7 +37,8 @@ def _examples() -> list[m.Message]:
         m.CommandAck(int(m.MsgType.MOVE_POSE), False, 42, "unreachable"),
         m.StepRequest(50, m.ServoJoint(np.zeros(6)), flags=m.FLAG_RENDER),
         m.StepRequest(1),
-        m.StepRequest(10**6, timeout_s=30.0),
+        m.StepRequest(10**6, timeout_s=30.0, client_id=2**64 - 1),
+        m.ResetRequest(0, client_id=0x1234),
         m.ResetRequest(2, np.zeros(6), pose),
         m.StepReply(arm, wr, safety, 12.5),
         m.ErrorReply(m.ErrorCode.WRONG_CLOCK_MODE, "realtime"),
@@ -180,6 +181,20 @@ def test_key_space_is_complete_and_unique() -> None:
     assert k.command_type_of("pdlor/other/cmd/stop") is None
 
 
+def test_a_client_token_key_names_its_client_and_nothing_else_does() -> None:
+    k = m.keys("ur10_left")
+    key = k.client_token(0xAB)
+    assert key == "pdlor/ur10_left/clients/00000000000000ab" and k.client_id_of(key) == 0xAB
+    assert k.client_id_of(k.client_token(2**64 - 1)) == 2**64 - 1
+    for other in ("pdlor/ur10_left/clients/xyz", "pdlor/ur10_left/clients/00000000000000000",
+                  "pdlor/other/clients/00000000000000ab", "pdlor/ur10_left/clients/0000000000000000",
+                  k.alive):
+        assert k.client_id_of(other) is None, other
+    for bad in (0, -1, 2**64, True, 1.0):
+        with pytest.raises(ConfigError):
+            k.client_token(bad)
+
+
 @pytest.mark.parametrize("bad", ["", "a/b", "x*", "with space", "é", "a" * 65])
 def test_robot_id_is_validated(bad: str) -> None:
     with pytest.raises(ValueError):
@@ -215,7 +230,7 @@ def test_a_step_nested_in_steps_is_refused_at_the_first_level():
     RecursionError instead of ProtocolError, and the daemon logged 3000-line tracebacks."""
     b = m.Stop(1.0).encode()
     for _ in range(500):
-        b = m.encode_header(m.MsgType.STEP_REQUEST, len(b) + 12) + struct.pack("<Id", 1, 0.0) + b
+        b = m.encode_header(m.MsgType.STEP_REQUEST, len(b) + 20) + struct.pack("<IdQ", 1, 0.0, 0) + b
     with pytest.raises(ProtocolError, match="STEP_REQUEST is not a command"):
         m.decode(b)
     reply = m.encode_header(m.MsgType.STEP_REPLY, len(b)) + b
@@ -232,7 +247,7 @@ def test_a_step_request_carries_its_timeout_and_refuses_one_that_is_not_a_wait()
     for bad in (float("nan"), float("inf"), -1.0, m.MAX_STEP_TIMEOUT_S * 2):
         with pytest.raises(ProtocolError, match="timeout_s"):
             m.StepRequest(7, timeout_s=bad).encode()
-        raw = good[:m.HEADER_SIZE] + struct.pack("<Id", 7, bad)
+        raw = good[:m.HEADER_SIZE] + struct.pack("<IdQ", 7, bad, 5)
         with pytest.raises(ProtocolError, match="timeout_s"):
             m.decode(raw)
 
