@@ -89,7 +89,7 @@ def main() -> None:
     p.add_argument("--actions", default="0.3,0.5,0.8")
     p.add_argument("--ticks-per-query", default="1,10")
     p.add_argument("--arm-limits-scale", type=float, default=None, help="daemon_arm_limits_scale (default: the env's)")
-    p.add_argument("--damping-min", default=None, help="T,R: the admittance damping floor (N*s/m, N*m*s/rad)")
+    p.add_argument("--damping-min", default=None, help="T,R or X,Y,Z,RX,RY,RZ: the admittance damping floor (N*s/m, N*m*s/rad)")
     p.add_argument("--aligned", action="store_true", help="no hand-off error")
     p.add_argument("--daemon-sim", default=None, metavar="JSON",
                    help='extra [sim] keys of the spawned daemon, e.g. \'{"servo_accel_limit_rad_s2": 150}\'')
@@ -105,10 +105,12 @@ def main() -> None:
     kw: dict = {"one_peg": a.one_peg}
     adm = AdmittanceConfig()
     if a.damping_min is not None:
-        t, r = (float(v) for v in a.damping_min.split(","))
+        v = [float(x) for x in a.damping_min.split(",")]
+        if len(v) not in (2, 6):
+            p.error("--damping-min takes T,R or X,Y,Z,RX,RY,RZ")
         import dataclasses
 
-        adm = dataclasses.replace(adm, damping_min=(t, t, t, r, r, r))
+        adm = dataclasses.replace(adm, damping_min=tuple(v) if len(v) == 6 else (v[0],) * 3 + (v[1],) * 3)
     kw["admittance"] = adm
     if a.aligned:
         kw.update(handoff_position_error_m=0.0, handoff_orientation_error_rad=0.0)
@@ -118,7 +120,7 @@ def main() -> None:
 
         dkw["daemon_sim_overrides"] = json.loads(a.daemon_sim)
     print(f"{a.task}, {'one peg' if a.one_peg else 'three pegs'}{', aligned' if a.aligned else ''}; "
-          f"damping floor {adm.damping_min[0]:g} N*s/m, {adm.damping_min[3]:g} N*m*s/rad"
+          f"damping floor {', '.join(f'{b:g}' for b in adm.damping_min)} (N*s/m x3, N*m*s/rad x3)"
           + (f"; arm limits x{a.arm_limits_scale:g}" if a.arm_limits_scale is not None else "")
           + (f"; daemon [sim] {a.daemon_sim}" if a.daemon_sim is not None else ""))
     envs = {"in process": ToolAssemblyEnv(a.task, **kw)}

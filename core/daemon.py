@@ -469,6 +469,7 @@ class Daemon:
         self.lockstep_stats = LockstepStats()
         self.lease = WorldLease()
         """Lockstep: which client steps the world (the one whose token lives, see world_lease)."""
+        self._held_warned: set[tuple[int, int | None]] = set()
         self._served_ticks: tuple[int, float] = (0, 0.0)
         self._info_sub: Any = None
         self._camera_sub: Any = None
@@ -919,7 +920,10 @@ class Daemon:
         why = self.lease.admit(client_id, what)
         if why is None:
             return None
-        log.warning("%s", why)
+        pair = (client_id, self.lease.holder)
+        if pair not in self._held_warned:  # once per client and holder: a client retrying in a
+            self._held_warned.add(pair)  # loop must not flood the log (info counts them all)
+            log.warning("%s", why)
         return m.ErrorReply(m.ErrorCode.HELD, why).encode()
 
     def _decode_query(self, query: Any, name: str, msg_type: m.MsgType) -> m.Message | bytes:

@@ -106,12 +106,15 @@ def test_one_client_at_a_time_holds_the_lockstep_world(ls_daemon) -> None:
             c1.step(4)
         with pytest.raises(LifecycleError, match=held):
             c1.reset_world()
+        for _ in range(5):  # a client retrying in a loop: every refusal counted, one logged
+            with pytest.raises(LifecycleError, match=held):
+                c1.step(1)
         assert c0.step(4).arm.tick == start + 4  # nothing of c1's ran
         assert c1.info()["robot_id"] == ls_daemon.robot_id  # reads are not gated
         world = c1.info()["lockstep"]["world"]
         assert world["holder"] == f"{c0.client_id:016x}" and world["holder_connected"]
         refused, handovers = world["refused"], world["handovers"]
-        assert refused >= 2
+        assert refused >= 7
         c0.close()
         t = time.monotonic()
         assert c1.step(1).arm.tick == start + 5
@@ -119,7 +122,7 @@ def test_one_client_at_a_time_holds_the_lockstep_world(ls_daemon) -> None:
         world = c1.info()["lockstep"]["world"]
         assert world["holder"] == f"{c1.client_id:016x}"
         assert world["handovers"] == handovers + 1 and world["refused"] == refused
-    assert "the lockstep world is held by client" in ls_daemon.log()
+    assert ls_daemon.log().count(f"step refused for client {c1.client_id:016x}") == 1
 
 
 @pytest.mark.slow
