@@ -27,6 +27,9 @@ def main() -> None:
     p.add_argument("--frequencies-hz", default="10,30,50,60,80,120")
     p.add_argument("--servo-accel-limit-rad-s2", type=float, default=None, help="[sim] servo_accel_limit_rad_s2")
     a = p.parse_args()
+    freqs = [float(s) for s in a.frequencies_hz.split(",")]
+    if any(not 0.0 < f < 250.0 for f in freqs):
+        p.error("--frequencies-hz: each in (0, 250) Hz, below the Nyquist frequency of the 2 ms target stream")
 
     from pdlor.sim_hardware.world import SimWorld, SimWorldConfig
 
@@ -45,7 +48,7 @@ def main() -> None:
         q0, _ = w.joint_state()
         n = int(round(1.0 / dt))
         for j in (int(s) for s in a.joints.split(",")):
-            for f in (float(s) for s in a.frequencies_hz.split(",")):
+            for f in freqs:
                 meas, cmd = [], []
                 for k in range(n):
                     qc = q0.copy()

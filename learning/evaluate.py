@@ -77,6 +77,17 @@ def _millimetres(text: str) -> float:
     return v
 
 
+def _six_floats(text: str) -> tuple[float, ...]:
+    """Six comma-separated finite numbers >= 0 (an argparse type)."""
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected six comma-separated numbers, got {text!r}") from None
+    if len(v) != 6 or not all(math.isfinite(x) and x >= 0.0 for x in v):
+        raise argparse.ArgumentTypeError(f"expected six finite numbers >= 0, got {text!r}")
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m pdlor.learning.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -89,15 +100,24 @@ def main(argv: list[str] | None = None) -> int:
                    help="diagnostic only: override the task's 100 policy steps")
     p.add_argument("--handoff-error-mm", type=_millimetres, default=None,
                    help="diagnostic only: override the 2 mm hand-off position error (0-100 mm)")
+    p.add_argument("--damping-min", type=_six_floats, default=None, metavar="X,Y,Z,RX,RY,RZ",
+                   help="diagnostic only: the admittance's damping floor (N*s/m, N*m*s/rad; default "
+                        "300,300,300,3,3,3)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     a = p.parse_args(argv)
     kw: dict = {"one_peg": a.one_peg}
+    if a.damping_min is not None:
+        from pdlor.control.admittance import AdmittanceConfig
+
+        kw["admittance"] = AdmittanceConfig(damping_min=a.damping_min)
     if a.max_episode_steps is not None:
         kw["max_episode_steps"] = a.max_episode_steps
     if a.handoff_error_mm is not None:
         kw["handoff_position_error_m"] = a.handoff_error_mm * 1e-3
     r = evaluate(a.task, a.policy, a.episodes, a.seed, **kw)
-    r.update({k: v for k, v in kw.items() if k != "one_peg"})
+    r.update({k: v for k, v in kw.items() if k not in ("one_peg", "admittance")})
+    if a.damping_min is not None:
+        r["damping_min"] = list(a.damping_min)
     if a.json:
         print(json.dumps(r))
     else:

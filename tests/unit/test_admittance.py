@@ -221,6 +221,37 @@ def test_lag_costs_k_env_tau_of_damping() -> None:
     assert settles(1.1 * k * (DT / 2 + ARM_LAG_S), ARM_LAG_S)
 
 
+def test_a_peg_stuck_on_the_cells_drive_settles_behind_the_arms_lag_at_the_default_floor() -> None:
+    """Laterally a stuck peg (friction holds it) leaves the cell's drive as the environment, on
+    both sides: its spring and its damper. In this linear model, behind the daemon's 0.4 ms lag,
+    the default floor settles; the ripple the daemon shows laterally (README, Backends) is
+    therefore not this loop's margin alone. Without the drive's damper, 200 N*s/m does not."""
+    def tail(b: float, c_env: float) -> float:
+        cfg = dataclasses.replace(AdmittanceConfig(), damping_min=(b,) * 3 + (3.0,) * 3)
+        ctrl = AdmittanceController(cfg)
+        ctrl.set_stiffness_action(np.full(6, 0.5))
+        T0 = _T()
+        ctrl.reset(T0)
+        ref = T0.copy()
+        ref[0, 3] += 0.001  # pulled 1 mm sideways against the stuck peg
+        ctrl.set_reference(ref)
+        w = np.zeros(6)
+        s_prev = p_prev = 0.0
+        forces = []
+        for _ in range(1500):
+            s = ctrl.command()[0, 3] - T0[0, 3]
+            s, s_prev = s - ARM_LAG_S / DT * (s - s_prev), s  # where the lagging arm is
+            f = -CELL_K_N_M * s - CELL.drive_damping_n_s_m[0] * c_env * (s - p_prev) / DT
+            p_prev = s
+            forces.append(f)
+            w[0] = f
+            ctrl.update(w, DT)
+        return float(np.abs(np.asarray(forces[-200:]) - forces[-1]).max())
+
+    assert tail(AdmittanceConfig().damping_min[0], 1.0) < 1e-6
+    assert tail(200.0, 0.0) > 1.0
+
+
 def test_damping_floor_threshold_is_k_env_dt_over_2() -> None:
     m, k, k_env = np.array([2.0]), np.array([100.0]), 1e5
     for b, stable in ((0.9 * k_env * DT / 2, False), (1.1 * k_env * DT / 2, True)):

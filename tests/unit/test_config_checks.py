@@ -124,10 +124,30 @@ def test_the_evaluation_command_line_is_checked():
     from pdlor.learning.evaluate import main
 
     for argv in (["--episodes", "0"], ["--episodes", "-1"], ["--policy", "bogus"], ["--seed", "-5"],
-                 ["--handoff-error-mm", "nan"], ["--handoff-error-mm", "-1"], ["--max-episode-steps", "0"]):
+                 ["--handoff-error-mm", "nan"], ["--handoff-error-mm", "-1"], ["--max-episode-steps", "0"],
+                 ["--damping-min", "300,3"], ["--damping-min", "nan,0,0,0,0,0"], ["--damping-min", "-1,0,0,0,0,0"],
+                 ["--damping-min", "a,b,c,d,e,f"]):
         with pytest.raises(SystemExit) as e:
             main(argv)
         assert e.value.code == 2, argv
+
+
+def test_the_evaluations_damping_floor_reaches_the_controller(capsys):
+    """--damping-min is the floor the episodes run with: the default's figures come back with
+    the default floor given explicitly, and other ones without it."""
+    import json
+
+    from pdlor.learning.evaluate import main
+
+    def run(*extra: str) -> dict:
+        assert main(["--policy", "fixed-mid", "--one-peg", "--episodes", "1", "--max-episode-steps", "30",
+                     "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    default, same, low = run(), run("--damping-min", "300,300,300,3,3,3"), run("--damping-min", "50,50,50,1,1,1")
+    assert same["damping_min"] == [300.0, 300.0, 300.0, 3.0, 3.0, 3.0]
+    assert same["mean_abs_fz_n"] == default["mean_abs_fz_n"]
+    assert low["mean_abs_fz_n"] != default["mean_abs_fz_n"]
 
 
 def test_a_table_setting_must_be_a_table():
