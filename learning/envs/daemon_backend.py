@@ -95,7 +95,7 @@ from typing import Any
 import numpy as np
 
 from pdlor.control.smoothing import UR10_SMOOTH_A_MAX_RAD_S2, UR10_SMOOTH_J_MAX_RAD_S3
-from pdlor.errors import ConfigError, NotConnectedError
+from pdlor.errors import ConfigError, LifecycleError, NotConnectedError
 from pdlor.geometry import matrix_to_quat, quat_to_matrix
 from pdlor.learning.envs.tool_assembly import EpisodeTask, StepAccumulator, ToolAssemblyConfig
 
@@ -326,6 +326,12 @@ class DaemonBackend(EpisodeTask):
             (k for k in poses if k.startswith("tool_flange")), key=lambda k: int(k[len("tool_flange"):]))]
         if len(tools) < self.n_tools:
             problems.append(f"{len(tools)} tool flanges in the daemon's world (need {self.n_tools})")
+        world = (info.get("lockstep") or {}).get("world") or {}
+        if world.get("holder_connected"):
+            # One client at a time steps a lockstep world: say so now, not at the first reset.
+            raise LifecycleError(f"daemon's world is held by client {world.get('holder')}, which is still "
+                                 "connected (one client at a time steps a lockstep daemon; close it, or "
+                                 "spawn a daemon for this env)")
         if problems:
             raise ConfigError("daemon not usable for ToolAssembly: " + "; ".join(problems)
                               + " (start it with the config of daemon_config_toml())")

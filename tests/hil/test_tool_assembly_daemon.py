@@ -91,6 +91,17 @@ def test_a_seeded_episode_replays_bit_for_bit_after_others(denv):
     assert max(abs(float(o[0]["observation"][8])) for o in first[1:]) > 0.05  # it did touch
 
 
+def test_a_second_env_on_a_held_daemon_is_refused_at_once(denv):
+    """An env attaching to a daemon another connected client steps would be refused at its
+    first reset; it is refused when it is made, naming the holder, and the holder goes on."""
+    from pdlor.errors import LifecycleError
+
+    denv.reset(seed=0)
+    with pytest.raises(LifecycleError, match=f"held by client {denv.backend.robot.client_id:016x}"):
+        ToolAssemblyEnv(task="single-tool", backend="daemon", daemon_endpoint=denv.backend.endpoint)
+    denv.step(np.full(6, 0.5))
+
+
 def test_aligned_episode_inserts_through_the_daemon(denv):
     """No hand-off error, fixed low stiffness: the pegs go in; success comes from the daemon's
     joint state (FK peg depths), not from anything the env sets itself."""
