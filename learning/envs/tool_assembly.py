@@ -150,7 +150,9 @@ class ToolAssemblyConfig:
 class SparseGoalReward:
     """Main-line HER reward r_g (paper Eq. 10, shifted to SB3's convention): 0 inside the goal
     region, -1 elsewhere. Vectorised over leading batch dimensions. The fuzzy auxiliary reward
-    (Eq. 9, r_f / r_p) is a later addition: pass another object with this call signature."""
+    (Eq. 9, r_f / r_p) is a later addition: pass another object with this call signature; each
+    step's ``info`` carries the external wrench at the sensor (``wrench_ext_ft``, N and N*m in
+    ``ft_sensor``, unclipped) for the force and torque deviations."""
 
     def __init__(self, cfg: ToolAssemblyConfig) -> None:
         self.pos_tol = cfg.goal_position_tolerance_m / cfg.obs_position_scale_m
@@ -577,6 +579,9 @@ class ToolAssemblyEnv(gym.Env):
         info = {
             "is_success": success, "failure": failed, "tool_index": self.backend.tool_index,
             "peg_depths_m": r["peg_depths_m"], "peg_offsets_m": r["peg_offsets_m"],
+            # SI, unclipped: what a reward on force and torque deviations (the paper's fuzzy
+            # r_f) needs when HER recomputes rewards from (achieved, desired, info)
+            "wrench_ext_ft": np.array(r["wrench_ext_ft"], dtype=np.float64),
         }
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         s.ret += reward

@@ -77,6 +77,34 @@ def test_compute_reward_vectorised_and_consistent():
     assert list(out) == [0.0, -1.0, -1.0, 0.0, 0.0]
 
 
+def test_a_reward_function_sees_each_steps_wrench_in_si_units():
+    """The seam for the fuzzy reward: ``reward_fn`` gets (achieved, desired, info), and info
+    carries the external wrench at the sensor, unscaled and unclipped, that the observation
+    shows divided by the force and torque limits."""
+    seen = []
+
+    def reward(achieved, desired, info):  # noqa: ANN001, ANN202
+        seen.append(info["wrench_ext_ft"].copy())
+        return -float(np.linalg.norm(info["wrench_ext_ft"][:3]))
+
+    e = ToolAssemblyEnv(one_peg=True, reward_fn=reward)
+    try:
+        e.reset(seed=1)
+        for _ in range(30):
+            obs, rew, term, trunc, info = e.step(np.full(6, 0.5))
+            w = info["wrench_ext_ft"]
+            assert w.shape == (6,) and w.dtype == np.float64
+            cfg = e.cfg
+            assert np.allclose(obs["observation"][6:9], np.clip(w[:3] / cfg.force_limit_n, -10, 10), atol=1e-6)
+            assert np.allclose(obs["observation"][9:12], np.clip(w[3:] / cfg.torque_limit_nm, -10, 10), atol=1e-6)
+            assert rew == pytest.approx(-np.linalg.norm(w[:3]))
+            if term or trunc:
+                break
+        assert len(seen) >= 20 and max(np.linalg.norm(v[:3]) for v in seen) > 5.0  # it touched
+    finally:
+        e.close()
+
+
 @pytest.mark.slow
 def test_aligned_episode_succeeds_and_misaligned_truncates_not_terminates():
     # no hand-off error: the fixed-stiffness drive inserts every peg -> terminated with success
