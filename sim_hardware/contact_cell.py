@@ -626,13 +626,22 @@ class ContactCell:
         p_ft = T[:3, 3] * S + R @ np.array([0.0, 0.0, self.ft_in_flange_m * S])
         f = np.zeros(3)
         tau = np.zeros(3)
-        for p in pts:
+        if pts:
+            # All points at once (a loop of np.cross took 1.2 ms for the ~56 points of three
+            # pegs on the face, twice per daemon tick); the same operations in the same order,
+            # summed one point after the other (cumsum), so the result is bit for bit the loop's.
+            a = np.array([(p[9], *p[7], p[10], *p[11], p[12], *p[13], *p[5]) for p in pts])
             # normal on B points from B to A: force on A (payload) is +fn * n; PyBullet reports
             # the friction impulses along its lateral directions as acting on B
-            fv = (p[9] * np.asarray(p[7]) - p[10] * np.asarray(p[11]) - p[12] * np.asarray(p[13]))
-            pos = np.asarray(p[5])
-            f += fv
-            tau += np.cross(pos - p_ft, fv)
+            fv = a[:, 0:1] * a[:, 1:4] - a[:, 4:5] * a[:, 5:8] - a[:, 8:9] * a[:, 9:12]
+            r = a[:, 12:15] - p_ft
+            tv = np.empty_like(fv)  # r x fv, as np.cross computes it, without its axis juggling
+            tv[:, 0] = r[:, 1] * fv[:, 2] - r[:, 2] * fv[:, 1]
+            tv[:, 1] = r[:, 2] * fv[:, 0] - r[:, 0] * fv[:, 2]
+            tv[:, 2] = r[:, 0] * fv[:, 1] - r[:, 1] * fv[:, 0]
+            zero = np.zeros((1, 3))
+            f = np.cumsum(np.vstack([zero, fv]), axis=0)[-1]
+            tau = np.cumsum(np.vstack([zero, tv]), axis=0)[-1]
         return np.concatenate([R.T @ f / _F, R.T @ tau / _T])
 
     def close(self) -> None:

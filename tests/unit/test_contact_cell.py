@@ -92,6 +92,31 @@ def test_rest_reading_is_payload_weight_and_matches_contact_sum(cell):
     assert w[2] < -30.0 and r.final_depth_m < 0.05e-3
 
 
+def test_the_summed_contact_wrench_is_each_points_force_and_moment_added_in_turn(cell):
+    """contact_wrench_ft sums every contact point at once (a loop of np.cross took 1.2 ms for
+    the ~56 points of three pegs on the face, twice per daemon tick); it must equal, bit for
+    bit, the definition: each point's normal and friction force, and its moment about the
+    sensor origin, added one point after the other."""
+    from pdlor.sim_hardware.contact_cell import _F, _T, S
+
+    insertion_probe(cell, tilt_rad=0.0, offset_m=1.0e-3, direction_rad=0.3, hold_s=0.05)
+    pb = cell._pb
+    pts = pb.getContactPoints(bodyA=cell._gantry, linkIndexA=cell._payload_link, physicsClientId=cell._cid)
+    assert len(pts) > 3
+    T = cell.flange_pose_cell()
+    R = T[:3, :3]
+    p_ft = T[:3, 3] * S + R @ np.array([0.0, 0.0, cell.ft_in_flange_m * S])
+    f, tau = np.zeros(3), np.zeros(3)
+    for p in pts:
+        fv = p[9] * np.asarray(p[7]) - p[10] * np.asarray(p[11]) - p[12] * np.asarray(p[13])
+        f += fv
+        tau += np.cross(np.asarray(p[5]) - p_ft, fv)
+    expect = np.concatenate([R.T @ f / _F, R.T @ tau / _T])
+    got = cell.contact_wrench_ft()
+    assert np.array_equal(got, expect), got - expect
+    assert np.linalg.norm(got[:3]) > 10.0  # pressing
+
+
 def _cruise(c: ContactCell, v: float) -> tuple[float, float, float]:
     """Command the flange from 5 cm above tool 0 along the cell's x, up to ``v`` at 5 m/s^2, a
     command every 2 ms; while cruising: (largest |F - payload weight| in N, largest distance
