@@ -84,11 +84,9 @@ class DaemonConfig:
     """Camera frame rate: wall clock in realtime, simulated time with lockstep_camera=cadence."""
     lockstep_camera: Literal["request", "cadence", "off"] = "request"
     """Lockstep rendering: on a step with FLAG_RENDER, at camera_rate_hz of sim time, or never."""
-    lockstep_publish: Literal["step", "tick", "off"] = "step"
-    """Lockstep: publish arm state and wrench after the last tick of each step (``step``),
-    after every tick (``tick``, slower), or never (``off``: the step replies carry the same
-    state, and a daemon stepped by one client need not publish it; safety status and events
-    are still published). Realtime always publishes every tick."""
+    lockstep_publish: Literal["step", "tick"] = "step"
+    """Lockstep: publish arm state and wrench after the last tick of each step (``step``) or
+    after every tick (``tick``, slower). Realtime always publishes every tick."""
     spin_s: float = 0.0002
     """Realtime: busy-wait this long before each deadline instead of sleeping (s). Commands
     that arrive while the loop spins are decoded (and their latency stamped) at once; those
@@ -1201,7 +1199,7 @@ class Daemon:
         cam = hw.devices.camera if self.cfg.camera else None
         cadence = cam is not None and self.cfg.lockstep_camera == "cadence"
         every = self.cfg.lockstep_publish == "tick"
-        last = req.n_ticks - 1 if self.cfg.lockstep_publish != "off" else -1
+        last = req.n_ticks - 1
         stopping = self._stop.is_set
         clock = time.monotonic
         with self._world_lock:
