@@ -627,7 +627,8 @@ class RobotClient:
         at ``q_rad``, or with tool0 at ``pose_b`` (T_base_tool0); latched stops are cleared
         when their cause is gone; the controllers' stiffness and force set point go back to
         their configured values (the selected mode stays). Returns the state after the reset
-        (works in both clock modes)."""
+        (works in both clock modes; on a lockstep daemon LifecycleError while another
+        connected client holds the world, as for :meth:`step`)."""
         self._require_open()
         if q_rad is not None and pose_b is not None:
             raise LimitViolation("give q_rad or pose_b, not both")
@@ -654,8 +655,10 @@ class RobotClient:
     def step(self, n_ticks: int = 1, command: m.Message | None = None, render: bool = False,
              timeout_s: float | None = None) -> m.StepReply:
         """Lockstep: advance ``n_ticks`` control ticks (after applying ``command``) and return
-        the state after them. Raises LifecycleError on a realtime daemon, LimitViolation when
-        the command was rejected (nothing stepped then), DeviceTimeoutError when no reply came
+        the state after them. Raises LifecycleError on a realtime daemon or while another
+        connected client holds the lockstep world (the first client to step or reset it holds
+        it until it closes; nothing stepped then), LimitViolation when the command was rejected
+        (nothing stepped then), DeviceTimeoutError when no reply came
         within ``timeout_s`` (default: the client's ``timeout_s``, at least 30 s). The request
         carries that timeout: the daemon stops a step it has served that long (the ticks run
         so far stay run; the next step goes on from there), so a step nobody waits for does not
