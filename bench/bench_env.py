@@ -5,7 +5,8 @@ cell, over Zenoh on loopback; two processes).
 python bench/bench_env.py [--episodes 3] [--repeats 3] [--pegs 1,3] [--legacy] [--workloads ...]
                           [--backend inprocess|daemon] [--ticks-per-query 1,10] [--tasks ...]
 Prints, per task and peg count, the median over ``--repeats`` runs of: policy steps/s (20 ms
-policy steps), simulated seconds per wall second, and the p50/p99 wall time of one policy step.
+policy steps), simulated seconds per wall second, and the p50/p99 wall time of one policy step
+(through the daemon also the daemon's mean time per control tick, info ``lockstep.tick_us``).
 Three workloads: a fixed mid stiffness action under the default 2 mm / 2 deg hand-off error
 (pegs blocked on the face, then usually the torque limit ends the episode), the scripted spiral
 policy under the default error (pegs sliding on the face under 10 N: the slow, many-contact
@@ -43,6 +44,7 @@ def run(task: str, episodes: int, one_peg: bool, workload: str, legacy: bool = F
     spiral = ContactSpiralPolicy()
     dts = []
     resets = []
+    daemon_ticks_us = None
     for ep in range(episodes):
         t0 = time.perf_counter()
         obs, _ = env.reset(seed=ep)
@@ -55,12 +57,14 @@ def run(task: str, episodes: int, one_peg: bool, workload: str, legacy: bool = F
             dts.append(time.perf_counter() - t0)
             if term or trunc:
                 break
+    if backend == "daemon":  # the daemon's own time per control tick over the whole run
+        daemon_ticks_us = env.unwrapped.backend.robot.info()["lockstep"]["tick_us"]
     env.close()
     dts = np.asarray(dts)
     sps = len(dts) / dts.sum()
     return {"steps": len(dts), "policy_steps_per_s": sps, "sim_s_per_wall_s": sps * env.cfg.policy_dt_s,
             "p50_ms": 1e3 * float(np.percentile(dts, 50)), "p99_ms": 1e3 * float(np.percentile(dts, 99)),
-            "reset_ms": 1e3 * float(np.median(resets))}
+            "reset_ms": 1e3 * float(np.median(resets)), "daemon_tick_us": daemon_ticks_us}
 
 
 def main() -> None:
@@ -88,7 +92,9 @@ def main() -> None:
         print(f"{where:14s} {task:11s} pegs={pegs} {labels[workload]:20s} steps={med['steps']:4d} "
               f"median {med['policy_steps_per_s']:6.1f} policy steps/s [{min(sps):.0f}-{max(sps):.0f}] "
               f"{med['sim_s_per_wall_s']:5.2f} sim-s/wall-s  p50 {med['p50_ms']:5.1f} ms  "
-              f"p99 {med['p99_ms']:5.1f} ms  reset {med['reset_ms']:5.1f} ms", flush=True)
+              f"p99 {med['p99_ms']:5.1f} ms  reset {med['reset_ms']:5.1f} ms"
+              + (f"  daemon tick {med['daemon_tick_us']:.0f} us" if med["daemon_tick_us"] is not None else ""),
+              flush=True)
 
 
 if __name__ == "__main__":

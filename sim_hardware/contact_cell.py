@@ -627,9 +627,10 @@ class ContactCell:
         f = np.zeros(3)
         tau = np.zeros(3)
         if pts:
-            # All points at once (a loop of np.cross took 1.2 ms for the ~56 points of three
-            # pegs on the face, twice per daemon tick); the same operations in the same order,
-            # summed one point after the other (cumsum), so the result is bit for bit the loop's.
+            # All points at once (a loop with np.cross per point took a median 0.6 ms, up to
+            # 1.8 ms for 80 points, twice per daemon tick: bench/bench_contact_sum.py); the
+            # same operations in the same order, summed one point after the other (cumsum), so
+            # the result is bit for bit the loop's.
             a = np.array([(p[9], *p[7], p[10], *p[11], p[12], *p[13], *p[5]) for p in pts])
             # normal on B points from B to A: force on A (payload) is +fn * n; PyBullet reports
             # the friction impulses along its lateral directions as acting on B

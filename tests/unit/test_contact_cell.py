@@ -93,8 +93,8 @@ def test_rest_reading_is_payload_weight_and_matches_contact_sum(cell):
 
 
 def test_the_summed_contact_wrench_is_each_points_force_and_moment_added_in_turn(cell):
-    """contact_wrench_ft sums every contact point at once (a loop of np.cross took 1.2 ms for
-    the ~56 points of three pegs on the face, twice per daemon tick); it must equal, bit for
+    """contact_wrench_ft sums every contact point at once (a loop with np.cross per point took
+    up to 1.8 ms, twice per daemon tick: bench/bench_contact_sum.py); it must equal, bit for
     bit, the definition: each point's normal and friction force, and its moment about the
     sensor origin, added one point after the other."""
     from pdlor.sim_hardware.contact_cell import _F, _T, S
