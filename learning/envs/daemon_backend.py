@@ -89,6 +89,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
 import weakref
 from typing import Any
 
@@ -266,7 +267,7 @@ class DaemonBackend(EpisodeTask):
         self.endpoint = endpoint
         try:
             self.robot = RobotClient.connect(robot_id, [endpoint], timeout_s=connect_timeout_s)
-            self._check_daemon(self.robot.info())
+            self._check_daemon(self._info_once_released())
         except BaseException as e:
             tail = self._log_tail()
             self.close()
@@ -309,6 +310,18 @@ class DaemonBackend(EpisodeTask):
             return ""
         with open(self._log_path, "rb") as f:
             return f.read()[-n:].decode(errors="replace")
+
+    def _info_once_released(self, wait_s: float = 0.5) -> dict[str, Any]:
+        """The daemon's info; while it shows another connected holder of the world, asked again
+        for up to ``wait_s`` (a holder that just closed its client may still be listed: its
+        liveliness token is withdrawn asynchronously)."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            info = self.robot.info()
+            world = (info.get("lockstep") or {}).get("world") or {}
+            if not world.get("holder_connected") or time.monotonic() >= deadline:
+                return info
+            time.sleep(0.02)
 
     def _check_daemon(self, info: dict[str, Any]) -> None:
         problems = []
