@@ -12,7 +12,7 @@ After the first contact (|Fz| > 2 N) it prints, for the deviations from a 32 ms 
 * the strongest frequencies of the Fx deviation and its correlation with tool0's x deviation.
 
     .venv/bin/python bench/bench_contact_ripple.py [--seeds 1,2] [--actions 0.5,0.3] [--three-pegs]
-        [--damping-min X,Y,Z,RX,RY,RZ] [--steps 100]
+        [--damping-min X,Y,Z,RX,RY,RZ] [--steps 100] [--daemon-sim JSON]
 """
 
 from __future__ import annotations
@@ -40,6 +40,9 @@ def main() -> None:
     p.add_argument("--three-pegs", action="store_true", help="the default task's three pegs (default: one)")
     p.add_argument("--damping-min", default=None, help="X,Y,Z,RX,RY,RZ: the admittance damping floor")
     p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--daemon-sim", default=None, metavar="JSON",
+                   help='extra [sim] keys of the spawned daemon, the hosted cell\'s under "contact_cell_config", '
+                        'e.g. \'{"contact_cell_config": {"friction": 0.1}}\'')
     a = p.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     actions = [float(s) for s in a.actions.split(",")]
@@ -67,7 +70,13 @@ def main() -> None:
     daemon_backend.DaemonBackend._query = recording_query
     print(f"daemon backend, {'three pegs' if a.three_pegs else 'one peg'}, 1 query per tick, damping floor "
           + ", ".join(f"{b:g}" for b in adm.damping_min))
-    env = ToolAssemblyEnv(task="single-tool", backend="daemon", one_peg=not a.three_pegs, admittance=adm)
+    kw = {}
+    if a.daemon_sim is not None:
+        import json
+
+        kw["daemon_sim_overrides"] = json.loads(a.daemon_sim)
+        print(f"  daemon [sim] {a.daemon_sim}")
+    env = ToolAssemblyEnv(task="single-tool", backend="daemon", one_peg=not a.three_pegs, admittance=adm, **kw)
     try:
         for seed, act in zip(seeds, actions, strict=True):
             env.reset(seed=seed)

@@ -178,7 +178,9 @@ def daemon_config_toml(cfg: ToolAssemblyConfig, robot_id: str = "ur10",
     the task's admittance parameters, the world's payload in the wrench processing, a reference
     speed that reaches each tick's target, force/torque limits at 1.5x the task's. Run it with
     ``pdlor daemon --config FILE``. ``sim_overrides``: further scalar keys of the ``[sim]`` table
-    (e.g. ``joint_position_gain``). ``arm_limits_scale``: factor on the UR10's ruckig joint
+    (e.g. ``joint_position_gain``), and under ``contact_cell_config`` a table of keys of the hosted
+    cell's :class:`~pdlor.sim_hardware.contact_cell.ContactCellConfig` (e.g. ``friction``).
+    ``arm_limits_scale``: factor on the UR10's ruckig joint
     acceleration / jerk limits (10-15 rad/s^2, 1000-1500 rad/s^3; joint speed limits kept): the
     in-process task drives the cell with the admittance command itself, and with the UR10's limits
     in the loop the task's admittance (2 kg virtual mass) bounces on the tool face; see
@@ -189,6 +191,10 @@ def daemon_config_toml(cfg: ToolAssemblyConfig, robot_id: str = "ur10",
 
     sim = daemon_sim_config(cfg)
     mass, com = world_payload_ft(sim)
+    overrides = dict(sim_overrides or {})
+    cell_overrides = overrides.pop("contact_cell_config", None) or {}
+    if not isinstance(cell_overrides, dict):
+        raise ConfigError(f"sim_overrides['contact_cell_config'] must be a table, got {cell_overrides!r}")
     adm = {f.name: getattr(cfg.admittance, f.name) for f in dataclasses.fields(cfg.admittance)}
     tables: dict[str, dict[str, Any]] = {
         "daemon": {"robot_id": robot_id, "listen": [listen], "clock": "lockstep", "hardware": "sim",
@@ -205,12 +211,13 @@ def daemon_config_toml(cfg: ToolAssemblyConfig, robot_id: str = "ur10",
                             "torque_limit_nm": SAFETY_LIMIT_FACTOR * cfg.torque_limit_nm},
         "sim": {"contact_cell": True,
                 "tools": [{"x_m": t.x_m, "y_m": t.y_m, "yaw_rad": t.yaw_rad} for t in sim.tools],
-                **(sim_overrides or {})},
+                **overrides},
         "sim.tool_geometry": {"peg_positions_m": [list(p) for p in sim.tool_geometry.peg_positions_m]},
         "sim.contact_cell_config": {
             "time_step_s": sim.contact_cell_config.time_step_s,
             "solver_iterations": sim.contact_cell_config.solver_iterations,
-            "solver_residual_threshold_m_s": sim.contact_cell_config.solver_residual_threshold_m_s},
+            "solver_residual_threshold_m_s": sim.contact_cell_config.solver_residual_threshold_m_s,
+            **cell_overrides},
         "sim.contact_cell_geometry": {"polygon_sides": sim.contact_cell_geometry.polygon_sides},
     }
     return _toml(tables)

@@ -211,6 +211,29 @@ def test_daemon_config_is_a_valid_daemon_file_whose_payload_model_matches_the_wo
         assert np.allclose(w.ft_raw_ft(), expect, atol=0.02), (w.ft_raw_ft(), expect)
 
 
+def test_daemon_config_overrides_reach_the_world_and_the_hosted_cell(tmp_path):
+    """sim_overrides: scalar [sim] keys, and the hosted cell's own keys under
+    contact_cell_config (a nested dict was written as an inline table next to the
+    [sim.contact_cell_config] table: invalid TOML); unknown cell keys are refused."""
+    from pdlor.daemon import load_config
+    from pdlor.errors import ConfigError
+    from pdlor.learning.envs.daemon_backend import daemon_config_toml
+
+    cfg = ToolAssemblyConfig()
+    path = tmp_path / "d.toml"
+    path.write_text(daemon_config_toml(cfg, sim_overrides={
+        "joint_position_gain": 0.2, "contact_cell_config": {"friction": 0.1}}))
+    f = load_config(path)
+    assert f.sim.joint_position_gain == 0.2
+    assert f.sim.contact_cell_config.friction == 0.1
+    assert f.sim.contact_cell_config.solver_iterations == cfg.solver_iterations  # the task's kept
+    path.write_text(daemon_config_toml(cfg, sim_overrides={"contact_cell_config": {"frictoin": 0.1}}))
+    with pytest.raises(ConfigError, match="frictoin"):
+        load_config(path)
+    with pytest.raises(ConfigError, match="must be a table"):
+        daemon_config_toml(cfg, sim_overrides={"contact_cell_config": 0.1})
+
+
 def test_episodes_do_not_depend_on_history():
     """Episode ``seed`` must play out the same whatever ran before it in the same env (PyBullet
     keeps contact caches across a teleport; the cell rebuilds its world on reset)."""
