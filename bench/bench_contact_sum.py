@@ -18,23 +18,6 @@ import time
 import numpy as np
 
 
-def per_point_loop(cell) -> np.ndarray:  # noqa: ANN001
-    """The sum as it was written before: one point at a time."""
-    from pdlor.sim_hardware.contact_cell import _F, _T, S
-
-    pts = cell._pb.getContactPoints(bodyA=cell._gantry, linkIndexA=cell._payload_link,
-                                    physicsClientId=cell._cid)
-    T = cell.flange_pose_cell()
-    R = T[:3, :3]
-    p_ft = T[:3, 3] * S + R @ np.array([0.0, 0.0, cell.ft_in_flange_m * S])
-    f, tau = np.zeros(3), np.zeros(3)
-    for p in pts:
-        fv = p[9] * np.asarray(p[7]) - p[10] * np.asarray(p[11]) - p[12] * np.asarray(p[13])
-        f += fv
-        tau += np.cross(np.asarray(p[5]) - p_ft, fv)
-    return np.concatenate([R.T @ f / _F, R.T @ tau / _T])
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="single-tool", choices=["single-tool", "multi-tool"])
@@ -45,6 +28,7 @@ def main() -> None:
     a = p.parse_args()
 
     from pdlor.learning.envs.tool_assembly import ToolAssemblyEnv
+    from pdlor.sim_hardware.contact_cell import contact_wrench_ft_per_point
 
     env = ToolAssemblyEnv(task=a.task, one_peg=a.one_peg)
     cell = env.backend.cell
@@ -60,7 +44,7 @@ def main() -> None:
                 w = cell.contact_wrench_ft()
                 t_new.append(time.perf_counter() - t)
                 t = time.perf_counter()
-                w_loop = per_point_loop(cell)
+                w_loop = contact_wrench_ft_per_point(cell)
                 t_loop.append(time.perf_counter() - t)
                 same += bool(np.array_equal(w, w_loop))
                 if term or trunc:

@@ -661,6 +661,23 @@ class ContactCell:
             pass
 
 
+def contact_wrench_ft_per_point(cell: ContactCell) -> np.ndarray:
+    """:meth:`ContactCell.contact_wrench_ft` as first written, one contact point at a time with
+    ``np.cross``: the definition the fast sum must equal bit for bit (slow: a median 0.6 ms for
+    three pegs on the face; for checks and ``bench/bench_contact_sum.py``)."""
+    pts = cell._pb.getContactPoints(bodyA=cell._gantry, linkIndexA=cell._payload_link,
+                                    physicsClientId=cell._cid)
+    T = cell.flange_pose_cell()
+    R = T[:3, :3]
+    p_ft = T[:3, 3] * S + R @ np.array([0.0, 0.0, cell.ft_in_flange_m * S])
+    f, tau = np.zeros(3), np.zeros(3)
+    for p in pts:
+        fv = p[9] * np.asarray(p[7]) - p[10] * np.asarray(p[11]) - p[12] * np.asarray(p[13])
+        f += fv
+        tau += np.cross(np.asarray(p[5]) - p_ft, fv)
+    return np.concatenate([R.T @ f / _F, R.T @ tau / _T])
+
+
 @dataclass
 class ProbeResult:
     """Outcome of one :func:`insertion_probe` run (SI)."""

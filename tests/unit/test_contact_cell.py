@@ -97,21 +97,13 @@ def test_the_summed_contact_wrench_is_each_points_force_and_moment_added_in_turn
     up to 1.8 ms, twice per daemon tick: bench/bench_contact_sum.py); it must equal, bit for
     bit, the definition: each point's normal and friction force, and its moment about the
     sensor origin, added one point after the other."""
-    from pdlor.sim_hardware.contact_cell import _F, _T, S
+    from pdlor.sim_hardware.contact_cell import contact_wrench_ft_per_point
 
     insertion_probe(cell, tilt_rad=0.0, offset_m=1.0e-3, direction_rad=0.3, hold_s=0.05)
-    pb = cell._pb
-    pts = pb.getContactPoints(bodyA=cell._gantry, linkIndexA=cell._payload_link, physicsClientId=cell._cid)
+    pts = cell._pb.getContactPoints(bodyA=cell._gantry, linkIndexA=cell._payload_link,
+                                    physicsClientId=cell._cid)
     assert len(pts) > 3
-    T = cell.flange_pose_cell()
-    R = T[:3, :3]
-    p_ft = T[:3, 3] * S + R @ np.array([0.0, 0.0, cell.ft_in_flange_m * S])
-    f, tau = np.zeros(3), np.zeros(3)
-    for p in pts:
-        fv = p[9] * np.asarray(p[7]) - p[10] * np.asarray(p[11]) - p[12] * np.asarray(p[13])
-        f += fv
-        tau += np.cross(np.asarray(p[5]) - p_ft, fv)
-    expect = np.concatenate([R.T @ f / _F, R.T @ tau / _T])
+    expect = contact_wrench_ft_per_point(cell)
     got = cell.contact_wrench_ft()
     assert np.array_equal(got, expect), got - expect
     assert np.linalg.norm(got[:3]) > 10.0  # pressing
