@@ -506,6 +506,14 @@ class ContactCell:
         limits (``max_flange_speed_m_s`` is below the arm's speeds: the cell's flange lagged
         the arm's, then jerked to a stop). The first call after construction or :meth:`reset`
         teleports the cell's flange to the commanded pose instead of dragging it there."""
+        self.advance(T_base_flange, dt_s)
+        return self.contact_wrench_ft()
+
+    def advance(self, T_base_flange: np.ndarray, dt_s: float) -> None:
+        """:meth:`step` without the contact wrench (optional host interface): the host calls it
+        for the physics steps whose wrench nobody can read, all but the last of one
+        ``SimWorld.step(n)``. Summing the contact points costs about as much as the cell's
+        physics step itself (``bench/bench_contact_sum.py``)."""
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise LimitViolation(f"dt_s must be > 0, got {dt_s}")
         if self._pending_teleport:
@@ -514,7 +522,6 @@ class ContactCell:
         else:
             self.set_flange_command(T_base_flange, "base")
         self._advance(max(1, int(round(dt_s / self.cfg.time_step_s))), math.inf)
-        return self.contact_wrench_ft()
 
     def reset(self) -> None:
         """Host reset hook: the next :meth:`step` re-seats the flange at its commanded pose."""

@@ -84,7 +84,10 @@ class ContactModel(Protocol):
     ``step`` gets ``T_base_flange`` (4x4, metres) each physics step and returns the contact
     wrench ``[fx, fy, fz, tx, ty, tz]`` (N, N*m) that the tool exerts on the sensor, expressed in
     the ``ft_sensor`` frame; the world adds it to the payload wrench the F/T sensor reads. An
-    optional ``reset()`` is called by :meth:`SimWorld.reset`.
+    optional ``reset()`` is called by :meth:`SimWorld.reset`. An optional ``advance(T_base_flange,
+    dt_s)`` is ``step`` without the wrench: :meth:`SimWorld.step` calls it for all but the last
+    physics step of one call, whose wrenches nobody can read (the world's lock is held
+    throughout), and ``step`` for the last.
     """
 
     def step(self, T_base_flange: np.ndarray, dt_s: float) -> np.ndarray: ...
@@ -764,7 +767,8 @@ class SimWorld:
             self._check_open()
             arm = self._arm
             cm = self._contact_model
-            for _ in range(n):
+            cm_advance = getattr(cm, "advance", None)
+            for i in range(n):
                 if arm is not None:
                     # Set-points are for the start of the step: PyBullet's position motor ends
                     # the step at set-point + target velocity * dt.
@@ -775,7 +779,11 @@ class SimWorld:
                 self.clock.advance(dt)
                 if cm is not None:
                     q, _ = self.joint_state()
-                    w = np.asarray(cm.step(self.kinematics.fk(q, "flange"), dt), dtype=np.float64)
+                    T_flange = self.kinematics.fk(q, "flange")
+                    if cm_advance is not None and i < n - 1:
+                        cm_advance(T_flange, dt)  # this step's wrench is never read
+                        continue
+                    w = np.asarray(cm.step(T_flange, dt), dtype=np.float64)
                     if w.shape == (6,) and np.all(np.isfinite(w)):
                         self._contact_wrench_ft = w
                     else:

@@ -180,3 +180,64 @@ def test_the_hosted_cell_follows_fast_arm_moves_and_adds_no_force_in_free_space(
         assert worst_pos < 0.5e-3, worst_pos  # one physics step's travel at 0.25 m/s, about
         assert worst_rot < 5e-3, worst_rot  # 3 rad/s: 3 mrad per step
         assert worst_f < 0.02, worst_f
+
+
+class _StepOnly:
+    """The hosted cell behind the bare ContactModel interface (``step`` and ``reset``, no
+    ``advance``): every physics step then sums the contact points."""
+
+    def __init__(self, cell) -> None:  # noqa: ANN001
+        self.cell = cell
+        self.steps = 0
+
+    def step(self, T_base_flange, dt_s):  # noqa: ANN001, ANN201
+        self.steps += 1
+        return self.cell.step(T_base_flange, dt_s)
+
+    def reset(self) -> None:
+        self.cell.restore_initial_state()  # what SimWorld.reset does for its own hosted cell
+        self.cell.reset()
+
+
+def test_skipping_the_contact_sum_of_unread_steps_changes_nothing_bit_for_bit():
+    """``SimWorld.step(2)`` sums the cell's contact points only after its last physics step
+    (``ContactCell.advance`` for the first): pressing three pegs on the face, every reading,
+    joint state and cell pose is the one of a world whose model sums after every step."""
+    worlds = [SimWorld(SimWorldConfig(contact_cell=True)) for _ in range(2)]
+    try:
+        fast, full = worlds
+        bare = _StepOnly(full.hosted_contact_cell)
+        full.set_contact_model(bare)
+        cell = fast.hosted_contact_cell
+        sums = []
+        contact_sum = cell.contact_wrench_ft
+        cell.contact_wrench_ft = lambda: (sums.append(1), contact_sum())[1]
+        T0 = _start(fast, lateral_m=0.004, height_m=0.0005)  # pegs land on the face beside the holes
+        q0 = _q_for_flange(fast, T0)
+        arms = []
+        for w in worlds:
+            w.reset(q0)
+            arm = w.devices().arm
+            if arm.lifecycle is not Lifecycle.ACTIVE:
+                arm.activate()
+            arms.append(arm)
+        q = q0.copy()
+        n = 300
+        peak = 0.0
+        for k in range(1, n + 1):
+            T = T0.copy()
+            T[:3, 3] += T0[:3, 2] * 0.002 * min(1.0, k / 200)  # 1.5 mm into the face, then hold
+            q = fast.kinematics.ik(T, q, "flange").q_rad
+            for w, arm in zip(worlds, arms, strict=True):
+                arm.servo_joint(q)
+                w.step(2)
+            a, b = fast.ft_raw_ft(), full.ft_raw_ft()
+            assert np.array_equal(a, b), (k, a, b)
+            assert np.array_equal(fast.joint_state()[0], full.joint_state()[0]), k
+            assert np.array_equal(cell.flange_pose_b(), full.hosted_contact_cell.flange_pose_b()), k
+            peak = max(peak, float(np.linalg.norm(fast._contact_wrench_ft[:3])))
+        assert peak > 10.0, peak  # the pegs pressed on the face: there were contact points to sum
+        assert len(sums) == n and bare.steps == 2 * n  # one sum per step(2), against two
+    finally:
+        for w in worlds:
+            w.close()
