@@ -2,7 +2,8 @@
 points at once) against the per-point loop it replaced (one ``np.cross`` per point, the
 definition the unit test checks it against bit for bit).
 
-The hosted cell calls it after each of the daemon's two physics steps per tick. Episodes of the
+The hosted cell calls it once per daemon tick, after the second of its two physics steps (after
+each of them until ``ContactCell.advance``: ``bench/bench_hosted_cell.py``). Episodes of the
 in-process task with a fixed stiffness action press the pegs on the tool face; after each
 policy step both are timed on the same contact state.
 

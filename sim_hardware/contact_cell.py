@@ -512,8 +512,8 @@ class ContactCell:
     def advance(self, T_base_flange: np.ndarray, dt_s: float) -> None:
         """:meth:`step` without the contact wrench (optional host interface): the host calls it
         for the physics steps whose wrench nobody can read, all but the last of one
-        ``SimWorld.step(n)``. Summing the contact points costs about as much as the cell's
-        physics step itself (``bench/bench_contact_sum.py``)."""
+        ``SimWorld.step(n)``: the sum costs a median 87 us with three pegs on the face
+        (``bench/bench_contact_sum.py``), and a daemon tick is two physics steps."""
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise LimitViolation(f"dt_s must be > 0, got {dt_s}")
         if self._pending_teleport:
@@ -635,7 +635,7 @@ class ContactCell:
         tau = np.zeros(3)
         if pts:
             # All points at once (a loop with np.cross per point took a median 0.6 ms, up to
-            # 1.8 ms for 80 points, twice per daemon tick: bench/bench_contact_sum.py); the
+            # 1.8 ms for 80 points, then twice per daemon tick: bench/bench_contact_sum.py); the
             # same operations in the same order, summed one point after the other (cumsum), so
             # the result is bit for bit the loop's.
             a = np.array([(p[9], *p[7], p[10], *p[11], p[12], *p[13], *p[5]) for p in pts])
@@ -683,6 +683,25 @@ def contact_wrench_ft_per_point(cell: ContactCell) -> np.ndarray:
         f += fv
         tau += np.cross(np.asarray(p[5]) - p_ft, fv)
     return np.concatenate([R.T @ f / _F, R.T @ tau / _T])
+
+
+class StepOnlyModel:
+    """A hosted cell behind the bare ``ContactModel`` interface (``step`` and ``reset``, no
+    ``advance``): its host sums the contact points after every physics step, as before
+    :meth:`ContactCell.advance`. The reference for checks and ``bench/bench_hosted_cell.py``;
+    ``steps`` counts the calls."""
+
+    def __init__(self, cell: ContactCell) -> None:
+        self.cell = cell
+        self.steps = 0
+
+    def step(self, T_base_flange: np.ndarray, dt_s: float) -> np.ndarray:
+        self.steps += 1
+        return self.cell.step(T_base_flange, dt_s)
+
+    def reset(self) -> None:
+        self.cell.restore_initial_state()  # what SimWorld.reset does for its own hosted cell
+        self.cell.reset()
 
 
 @dataclass

@@ -9,6 +9,7 @@ import pytest
 
 from pdlor.drivers.base import Lifecycle
 from pdlor.errors import ConfigError
+from pdlor.sim_hardware.contact_cell import StepOnlyModel
 from pdlor.sim_hardware.tool_geometry import FACE_RECESS_M
 from pdlor.sim_hardware.world import GRAVITY_M_S2, SimWorld, SimWorldConfig
 
@@ -182,23 +183,6 @@ def test_the_hosted_cell_follows_fast_arm_moves_and_adds_no_force_in_free_space(
         assert worst_f < 0.02, worst_f
 
 
-class _StepOnly:
-    """The hosted cell behind the bare ContactModel interface (``step`` and ``reset``, no
-    ``advance``): every physics step then sums the contact points."""
-
-    def __init__(self, cell) -> None:  # noqa: ANN001
-        self.cell = cell
-        self.steps = 0
-
-    def step(self, T_base_flange, dt_s):  # noqa: ANN001, ANN201
-        self.steps += 1
-        return self.cell.step(T_base_flange, dt_s)
-
-    def reset(self) -> None:
-        self.cell.restore_initial_state()  # what SimWorld.reset does for its own hosted cell
-        self.cell.reset()
-
-
 def test_skipping_the_contact_sum_of_unread_steps_changes_nothing_bit_for_bit():
     """``SimWorld.step(2)`` sums the cell's contact points only after its last physics step
     (``ContactCell.advance`` for the first): pressing three pegs on the face, every reading,
@@ -206,7 +190,7 @@ def test_skipping_the_contact_sum_of_unread_steps_changes_nothing_bit_for_bit():
     worlds = [SimWorld(SimWorldConfig(contact_cell=True)) for _ in range(2)]
     try:
         fast, full = worlds
-        bare = _StepOnly(full.hosted_contact_cell)
+        bare = StepOnlyModel(full.hosted_contact_cell)
         full.set_contact_model(bare)
         cell = fast.hosted_contact_cell
         sums = []
