@@ -33,13 +33,15 @@ command (the force then acts on where the arm was) costs about ``k_env * tau`` m
 The paper's ``2*zeta*sqrt(K*M)`` alone is far below that for soft ``K`` (e.g. 28 N*s/m for
 K=100 N/m, M=2 kg, against 200 N*s/m for k_env=2e5 N/m at 2 ms). The stiffest environment in
 pdlor's own simulator is the contact cell's flange drive (2e5 N/m, 2e3 N*m/rad in series with
-the contact), and the daemon's command path (IK, ruckig, the simulated UR's servo and joint
-motors) lags its command by about 0.4 ms at the 50-60 Hz of that contact mode. So
-``damping_min`` defaults to 300 N*s/m and 3 N*m*s/rad: stable against 2e5 N/m and 2e3 N*m/rad
-at 2 ms with up to ~0.5 ms of lag. (At 150 / 1.5, the value before, the loop through the daemon
-fell into a 60 Hz limit cycle on the tool face; which perturbation started it, e.g. the cadence
-of the target poses, decided whether an episode failed.) Set it to zeros to get the paper's
-damping exactly.
+the contact), and the daemon's command path (IK, ruckig's stream follower, the simulated UR's
+servo and joint motors) lags its command by 0.84-0.99 ms at the 50-60 Hz of that contact mode
+(``bench/bench_servo_response.py --smoother 10``; the follower alone 0.41-0.63 ms). So
+``damping_min`` defaults to 400 N*s/m and 4 N*m*s/rad: stable against 2e5 N/m and 2e3 N*m/rad
+at 2 ms with up to ~1 ms of lag. (At 300 / 3, sized on the servo and motors' 0.4 ms alone, the
+loop through the daemon was marginal and rippled laterally on the tool face; at 150 / 1.5 it
+fell into a 60 Hz limit cycle there, and which perturbation started it, e.g. the cadence of the
+target poses, decided whether an episode failed.) Set it to zeros to get the paper's damping
+exactly; a real arm's path needs its own lag measured.
 """
 
 from __future__ import annotations
@@ -132,7 +134,7 @@ class AdmittanceConfig:
     """Stiffness at action 0: N/m (translation), N*m/rad (rotation). Must be > 0."""
     k_max: Vec6 = (5000.0, 5000.0, 5000.0, 100.0, 100.0, 100.0)
     """Stiffness at action 1: N/m (translation), N*m/rad (rotation). Must be >= k_min."""
-    damping_min: Vec6 = (300.0, 300.0, 300.0, 3.0, 3.0, 3.0)
+    damping_min: Vec6 = (400.0, 400.0, 400.0, 4.0, 4.0, 4.0)
     """Damping floor b_floor: N*s/m (translation), N*m*s/rad (rotation); B = max(2 zeta
     sqrt(K M), b_floor). Keep above k_env * (dt / 2 + arm lag) for contact stability (module
     docstring); zeros = paper."""

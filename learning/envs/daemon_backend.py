@@ -66,9 +66,9 @@ Differences from the in-process backend (the two are not bit-identical):
   UR's own servo limit (15 rad/s^2, not scaled) makes the arm ring; 10 follows the in-process
   force trace on the face and inserts aligned pegs (figures in the README, Assembly tasks,
   Backends).
-* The loop through the arm lags its command by about 0.4 ms more than in process; the
-  admittance's damping floor (300 N*s/m, :mod:`pdlor.control.admittance`) covers that against
-  the cell's drive spring. With the former 150 N*s/m the face contact fell into a 60 Hz limit
+* The loop through the arm lags its command by about 0.9 ms more than in process (ruckig's
+  stream follower, the simulated UR's servo and motors); the admittance's damping floor (400
+  N*s/m, :mod:`pdlor.control.admittance`) covers that against the cell's drive spring. With the former 150 N*s/m the face contact fell into a 60 Hz limit
   cycle, started by whatever small perturbation came first (the ``ticks_per_query`` cadence of
   the target poses, for one).
 

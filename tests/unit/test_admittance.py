@@ -155,10 +155,13 @@ def _wall_run(cfg: AdmittanceConfig, axis: int, action: float, k_env: float, dep
 
 # The contact cell's flange drive: the stiffest environment in pdlor's simulator (it is in series
 # with the contact), and the lag of the daemon's command path (IK, ruckig, the simulated UR's
-# servo and joint motors) behind its command at that contact's 50-60 Hz.
+# servo and joint motors) behind its command at that contact's 50-60 Hz:
+# `bench/bench_servo_response.py --smoother 10` measures 0.84-0.99 ms, of which ruckig's stream
+# follower 0.41-0.63 ms (0.4 ms was the servo and motors alone, and the floor sized on it, 300
+# N*s/m, does not settle behind 0.9 ms).
 CELL = ContactCellConfig()
 CELL_K_N_M, CELL_K_NM_RAD = CELL.drive_stiffness_n_m[2], CELL.drive_rot_stiffness_nm_rad
-ARM_LAG_S = 0.0004
+ARM_LAG_S = 0.0009
 
 
 @pytest.mark.parametrize("axis,k_env,depth,lag_s", [
@@ -208,9 +211,22 @@ def test_the_former_floor_goes_unstable_against_the_contact_cell(lag_s: float) -
     assert np.abs(forces[-200:] - f_eq).max() > 0.5 * abs(f_eq)
 
 
+@pytest.mark.parametrize("axis,k_env,depth", [(2, CELL_K_N_M, 0.005), (4, CELL_K_NM_RAD, 0.05)])
+def test_the_floor_sized_on_the_servo_alone_does_not_settle_behind_the_whole_path(axis: int, k_env: float,
+                                                                                   depth: float) -> None:
+    """300 N*s/m and 3 N*m*s/rad covered the 0.4 ms of the simulated UR's servo and motors
+    alone; behind the whole path's 0.9 ms (ruckig's stream follower included) the wall contact
+    does not settle, while the default floor does (the parametrized stable-wall test above)."""
+    before = dataclasses.replace(AdmittanceConfig(), damping_min=(300.0, 300.0, 300.0, 3.0, 3.0, 3.0))
+    forces, f_eq = _wall_run(before, axis, 0.5, k_env, depth, lag_s=ARM_LAG_S)
+    assert np.abs(forces[-200:] - f_eq).max() > 0.5 * abs(f_eq)
+    forces, f_eq = _wall_run(AdmittanceConfig(), axis, 0.5, k_env, depth, lag_s=ARM_LAG_S)
+    assert np.abs(forces[-200:] - f_eq).max() < 0.01 * abs(f_eq)
+
+
 def test_lag_costs_k_env_tau_of_damping() -> None:
-    """Just above k_env*dt/2 the loop settles with a perfect arm but not behind a 0.4 ms lag;
-    above k_env*(dt/2 + tau) it settles behind it too."""
+    """Just above k_env*dt/2 the loop settles with a perfect arm but not behind the daemon's
+    0.9 ms lag; above k_env*(dt/2 + tau) it settles behind it too."""
     def settles(b: float, lag_s: float) -> bool:
         cfg = dataclasses.replace(AdmittanceConfig(), damping_min=(b,) * 3 + (3.0,) * 3)
         forces, f_eq = _wall_run(cfg, 2, 0.0, CELL_K_N_M, 0.005, lag_s=lag_s)
@@ -223,7 +239,7 @@ def test_lag_costs_k_env_tau_of_damping() -> None:
 
 def test_a_peg_stuck_on_the_cells_drive_settles_behind_the_arms_lag_at_the_default_floor() -> None:
     """Laterally a stuck peg (friction holds it) leaves the cell's drive as the environment, on
-    both sides: its spring and its damper. In this linear model, behind the daemon's 0.4 ms lag,
+    both sides: its spring and its damper. In this linear model, behind the daemon's 0.9 ms lag,
     the default floor settles; the ripple the daemon shows laterally (README, Backends) is
     therefore not this loop's margin alone. Without the drive's damper, 200 N*s/m does not."""
     def tail(b: float, c_env: float) -> float:

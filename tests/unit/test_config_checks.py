@@ -144,8 +144,8 @@ def test_the_evaluations_damping_floor_reaches_the_controller(capsys):
                      "--json", *extra]) == 0
         return json.loads(capsys.readouterr().out)
 
-    default, same, low = run(), run("--damping-min", "300,300,300,3,3,3"), run("--damping-min", "50,50,50,1,1,1")
-    assert same["damping_min"] == [300.0, 300.0, 300.0, 3.0, 3.0, 3.0]
+    default, same, low = run(), run("--damping-min", "400,400,400,4,4,4"), run("--damping-min", "50,50,50,1,1,1")
+    assert same["damping_min"] == [400.0, 400.0, 400.0, 4.0, 4.0, 4.0]
     assert same["mean_abs_fz_n"] == default["mean_abs_fz_n"]
     assert low["mean_abs_fz_n"] != default["mean_abs_fz_n"]
 
