@@ -304,7 +304,8 @@ def test_admittance_on_stiff_face_is_stable_over_k_range(action):
             payload_mass_kg=cell.cfg.payload_mass_kg, payload_com_ft_m=tuple(cell._com_link_m),
             ctrl_position_ft_m=(0.0, 0.0, -cell.ft_in_flange_m)))
         fz = []
-        for _ in range(400):  # 0.8 s at 2 ms
+        for _ in range(600):  # 1.2 s at 2 ms (at K_min and the 400 N*s/m floor the 0.5 mm gap
+            # closes at ~0.6 s: in 0.8 s the contact began in the window checked for growth)
             we = wp.process(cell.wrench_ft, cell.ft_pose_b()[:3, :3], 0.002)
             cell.set_flange_command(ctrl.update(we, 0.002), "cell")
             cell.step_physics(4)
