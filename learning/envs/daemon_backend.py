@@ -68,9 +68,10 @@ Differences from the in-process backend (the two are not bit-identical):
   Backends).
 * The loop through the arm lags its command by about 0.9 ms more than in process (ruckig's
   stream follower, the simulated UR's servo and motors); the admittance's damping floor (400
-  N*s/m, :mod:`pdlor.control.admittance`) covers that against the cell's drive spring. With the former 150 N*s/m the face contact fell into a 60 Hz limit
-  cycle, started by whatever small perturbation came first (the ``ticks_per_query`` cadence of
-  the target poses, for one).
+  N*s/m, :mod:`pdlor.control.admittance`) covers that against the cell's drive spring. With
+  the former 150 N*s/m the face contact fell into a 60 Hz limit cycle, started by whatever
+  small perturbation came first (the ``ticks_per_query`` cadence of the target poses, for
+  one); at 300 it rippled laterally.
 
 Spawned daemon: ``spawn=True`` (default when no endpoint is given) runs ``python -m pdlor.cli
 daemon --config <generated TOML>`` (:func:`daemon_config_toml`) on a free loopback port and stops
