@@ -64,6 +64,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 RUNTIME_STOPPED, RUNTIME_PLAYING, RUNTIME_PAUSED = 1, 2, 4
+_WATCHDOG_STALL_CYCLES = 10
+"""A gap of more than this many cycle periods between two watchdog checks is the controller's
+own stall (its process descheduled), not counted against the RTDE client (20 ms at 500 Hz)."""
 JOINT_MODE_RUNNING, JOINT_MODE_IDLE, JOINT_MODE_POWER_OFF = 253, 255, 239
 
 # safety_status_bits
@@ -231,6 +234,10 @@ class Ur10Controller:
         self._ft_bias = np.zeros(6)
         self._watchdog: tuple[float, int] | None = None
         self._watchdog_stamp = time.monotonic()
+        self._last_check_s: float | None = None
+        self.watchdog_stall_s = 0.0
+        """Time the controller's own cycle stalled (the process descheduled) while its RTDE
+        watchdog was armed: not counted as the client's silence (s, summed)."""
         self.cycle_count = 0
         self._cv = threading.Condition()
         self._snapshot: Snapshot = {}
@@ -392,10 +399,27 @@ class Ur10Controller:
             self.safety_mode = s
 
     def _check_watchdog(self) -> None:
+        """Stop the program when the watchdog's register went unwritten for longer than the
+        client's ``setWatchdog`` period. A real controller cycles on a real-time kernel; this
+        one is a process that can be descheduled, and when its cycle comes late the client's
+        updates may still wait in the socket for the receiver thread. The time the cycle itself
+        stalled (more than ``_WATCHDOG_STALL_CYCLES`` periods between checks) is therefore not
+        the client's silence: the deadline moves on by it (``watchdog_stall_s``). A client that
+        stops writing while the controller cycles trips it as on the real controller."""
         wd = self._watchdog
+        now = time.monotonic()
+        last, self._last_check_s = self._last_check_s, now
         if wd is not None and self.runtime_state == RUNTIME_PLAYING:
-            if time.monotonic() - self._watchdog_stamp > wd[0]:
-                self.stop_program("RTDE watchdog: input_int_register not updated in time")
+            if last is not None and now - last > _WATCHDOG_STALL_CYCLES * self.dt_s:
+                stall = now - last - self.dt_s
+                with self._io_lock:
+                    self._watchdog_stamp += stall
+                self.watchdog_stall_s += stall
+                log.debug("controller cycle stalled %.1f ms: not counted by the RTDE watchdog", stall * 1e3)
+            silent = now - self._watchdog_stamp
+            if silent > wd[0]:
+                self.stop_program(f"RTDE watchdog: input_int_register not updated in time ({silent * 1e3:.0f} ms "
+                                  f"without an update, limit {wd[0] * 1e3:.0f} ms)")
 
     def _publish(self) -> Snapshot:
         q = self.q

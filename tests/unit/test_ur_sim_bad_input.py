@@ -345,3 +345,36 @@ def test_plausible_settings_are_still_applied(ctrl, regs) -> None:  # noqa: ANN0
     assert wait_until(lambda: ctrl.out_int[0] == DONE)
     assert ctrl.payload_kg == 2.5
     assert ctrl.runtime_state == RUNTIME_PLAYING
+
+
+def test_the_rtde_watchdog_does_not_count_the_controllers_own_stall(ur10) -> None:  # noqa: ANN001
+    """The simulated controller is a process that can be descheduled; a real one is not. A
+    cycle that comes 300 ms late (the client's updates waited in the socket meanwhile) does not
+    stop the script on a 100 ms watchdog, while cycles without an update do, after 100 ms of
+    them, naming the gap. (A clean-clone run saw the HIL test's control script stop on its 2 Hz
+    watchdog, a gap of 375 ms or more, whose cause the log did not name.)"""
+    c = Ur10Controller(Ur10ControllerConfig(rtde_port=0, dashboard_port=0, script_port=0),
+                       arm=FakeArm(fk=ur10.fk), ft=FakeForceTorque())
+    c.start(realtime=False)  # hosted: the test runs the cycles
+    try:
+        send_program(c, CONTROL_SCRIPT)
+        assert wait_until(lambda: c.runtime_state == RUNTIME_PLAYING)
+        reg = 23  # an input register the control script leaves alone
+        c.set_watchdog(10.0, reg)
+        for k in range(20):
+            c.apply_inputs([("int", reg)], [k])
+            c.cycle()
+            time.sleep(c.dt_s)
+        time.sleep(0.3)  # the controller stalls; the client's kick arrives when it is back
+        c.cycle()
+        assert c.runtime_state == RUNTIME_PLAYING, c.last_program_error
+        assert c.watchdog_stall_s > 0.25
+        c.apply_inputs([("int", reg)], [99])
+        t_kick = time.monotonic()
+        while c.runtime_state == RUNTIME_PLAYING and time.monotonic() < t_kick + 3.0:
+            c.cycle()  # the controller cycles, the client is silent
+            time.sleep(c.dt_s)
+        assert c.runtime_state == RUNTIME_STOPPED
+        assert "RTDE watchdog" in c.last_program_error and "limit 100 ms" in c.last_program_error
+    finally:
+        c.stop()
