@@ -59,7 +59,11 @@ def sim():  # noqa: ANN201
 @pytest.fixture
 def arm(sim):  # noqa: ANN001, ANN201
     _, host = sim
-    a = Ur10RtdeArm(Ur10RtdeConfig(host=host, max_stale_s=0.5))  # this VM stalls: as the HIL configs
+    # This VM stalls single processes for over 100 ms: as the HIL configs, a 0.5 s stale limit
+    # and a 2 Hz RTDE watchdog (at the default 10 Hz a clean-clone run read a speedJ back at
+    # 0 rad/s after 0.4 s, most likely the watchdog after a stall; the simulator's log is not
+    # kept). The watchdog's own test below runs at 10 Hz.
+    a = Ur10RtdeArm(Ur10RtdeConfig(host=host, max_stale_s=0.5, watchdog_min_frequency_hz=2.0))
     yield a
     a.shutdown()
 
