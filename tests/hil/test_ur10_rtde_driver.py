@@ -10,6 +10,7 @@ import random
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -26,11 +27,17 @@ Q_HOME = np.array([-2.9586, -1.8456, 2.1917, -1.9169, -1.5708, -1.3878])
 
 
 def start_sim(extra: list[str] | None = None) -> tuple[subprocess.Popen, str]:
+    """The simulated controller on a random loopback host. Its log (INFO: programs started and
+    stopped, the watchdog's trips with their gap) is kept in ``p.log_path``, printed by the
+    ``arm`` fixture, so a failure shows where to look."""
     for _ in range(10):
         host = f"127.{random.randint(1, 254)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
-        p = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host,
-                              "--unlock-delay-s", "0.3", *(extra or [])],
-                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        fd, log_path = tempfile.mkstemp(prefix="pdlor_simur10_", suffix=".log")
+        with os.fdopen(fd, "w") as log:
+            p = subprocess.Popen([sys.executable, "-m", "pdlor.cli", "sim", "ur10", "--host", host,
+                                  "--unlock-delay-s", "0.3", "--log-level", "INFO", *(extra or [])],
+                                 stdout=subprocess.PIPE, stderr=log, text=True)
+        p.log_path = log_path  # type: ignore[attr-defined]
         assert p.stdout is not None
         line = p.stdout.readline()
         if line.startswith("pdlor sim ur10: URControl"):
@@ -58,7 +65,8 @@ def sim():  # noqa: ANN201
 
 @pytest.fixture
 def arm(sim):  # noqa: ANN001, ANN201
-    _, host = sim
+    p, host = sim
+    print(f"simulated controller's log: {p.log_path}")
     # This VM stalls single processes for over 100 ms: as the HIL configs, a 0.5 s stale limit
     # and a 2 Hz RTDE watchdog (at the default 10 Hz a clean-clone run read a speedJ back at
     # 0 rad/s after 0.4 s, most likely the watchdog after a stall; the simulator's log is not
