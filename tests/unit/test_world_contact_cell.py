@@ -42,11 +42,17 @@ def _start(w: SimWorld, lateral_m: float, height_m: float) -> np.ndarray:
     return T
 
 
-def _drive_down(w: SimWorld, T0: np.ndarray, depth_m: float, speed_m_s: float = 0.01, hold_s: float = 0.1) -> None:
-    """Servo the arm so that the flange descends ``depth_m`` along its z (2 ms servo period)."""
+def _active_arm(w: SimWorld):  # noqa: ANN202
+    """The world's simulated arm, activated if it is not yet."""
     arm = w.devices().arm
     if arm.lifecycle is not Lifecycle.ACTIVE:
         arm.activate()
+    return arm
+
+
+def _drive_down(w: SimWorld, T0: np.ndarray, depth_m: float, speed_m_s: float = 0.01, hold_s: float = 0.1) -> None:
+    """Servo the arm so that the flange descends ``depth_m`` along its z (2 ms servo period)."""
+    arm = _active_arm(w)
     q = np.asarray(w.joint_state()[0])
     n = int(round(depth_m / (speed_m_s * 0.002)))
     for k in range(1, n + int(hold_s / 0.002) + 1):
@@ -164,8 +170,7 @@ def test_the_hosted_cell_follows_fast_arm_moves_and_adds_no_force_in_free_space(
              lambda: arm.move_joint(q_wrist, 3.0, 20.0)]
     for start in moves:
         w.reset()
-        if arm.lifecycle is not Lifecycle.ACTIVE:
-            arm.activate()
+        _active_arm(w)
         w.step(5)
         start()
         worst_pos = worst_rot = worst_f = 0.0
@@ -198,13 +203,9 @@ def test_skipping_the_contact_sum_of_unread_steps_changes_nothing_bit_for_bit():
         cell.contact_wrench_ft = lambda: (sums.append(1), contact_sum())[1]
         T0 = _start(fast, lateral_m=0.004, height_m=0.0005)  # pegs land on the face beside the holes
         q0 = _q_for_flange(fast, T0)
-        arms = []
         for w in worlds:
             w.reset(q0)
-            arm = w.devices().arm
-            if arm.lifecycle is not Lifecycle.ACTIVE:
-                arm.activate()
-            arms.append(arm)
+        arms = [_active_arm(w) for w in worlds]
         q = q0.copy()
         n = 300
         peak = 0.0
