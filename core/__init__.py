@@ -6,4 +6,9 @@ Layering: the leaf modules of this root package (``errors``, ``units``, ``geomet
 top modules (``messages``, ``transport``, ``daemon``, ``client``, ``cli``) may import everything.
 """
 
+from pdlor import _native
+
 __version__ = "0.1.0"
+
+if _native.pure_python_forced():
+    _native.install_source_finder()

@@ -17,7 +17,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     lines = ["usage: pdlor <command> [options]", "", "commands:"]
     lines += [f"  {name:<8} {helptext}" for name, (_, helptext) in SUBCOMMANDS.items()]
-    lines += ["", "pdlor <command> --help shows the options of one command."]
+    lines += ["", "pdlor <command> --help shows the options of one command.",
+              "pdlor --version [-v] shows the version and which modules run compiled (-v: each one)."]
     return "\n".join(lines)
 
 
@@ -27,9 +28,9 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0 if args else 2
     if args[0] in ("-V", "--version"):
-        from pdlor import __version__
+        from pdlor import __version__, _native
 
-        print(f"pdlor {__version__}")
+        print(f"pdlor {__version__}: {_native.summary('-v' in args[1:] or '--verbose' in args[1:])}")
         return 0
     name = args[0]
     if name not in SUBCOMMANDS:

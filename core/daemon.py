@@ -44,7 +44,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from pdlor import __version__
+from pdlor import __version__, _native
 from pdlor import messages as m
 from pdlor.config import from_mapping, read_toml
 from pdlor.control.pipeline import PipelineConfig
@@ -781,6 +781,7 @@ class Daemon:
             "schema_version": m.SCHEMA_VERSION,
             "zenoh_version": _dist_version("eclipse-zenoh"),
             "python": sys.version.split()[0],
+            "native": _native.status(),
             "pid": os.getpid(),
             "hardware": c.hardware,
             "clock": c.clock,

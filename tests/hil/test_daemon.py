@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 
+from pdlor import _native
 from pdlor import messages as m
 from pdlor.client import RobotClient
 from pdlor.errors import DeviceTimeoutError, LifecycleError, NotConnectedError, SafetyStop
@@ -31,6 +32,8 @@ def test_info_reply(rt_daemon) -> None:
     keys = {row["key"] for row in info["keys"]}
     assert keys == {row["key"] for row in m.keys("hil_rt").table()}
     assert info["counters"]["ticks"] > 0
+    # Which control-tick modules the daemon runs compiled: as this process, the same install.
+    assert info["native"] == _native.status()
     # The kernel's account of the loop thread: it spins to each deadline, so it is on a CPU for
     # most of its life; the totals grow between two replies.
     lt = info["loop_thread"]
