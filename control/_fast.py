@@ -11,10 +11,11 @@ from pdlor.geometry import rotation_to_quat_scalar
 
 
 def all_finite(a: np.ndarray) -> bool:
-    """True when every element is finite (conservative: magnitudes beyond 1e154 also count
-    as non-finite, since their square overflows)."""
-    flat = a.ravel()
-    return math.isfinite(float(flat.dot(flat)))
+    """True when every element is finite (conservative: elements whose sum overflows, beyond
+    about 1e308, also count as non-finite). A NaN or an inf makes the sum NaN or inf; summing
+    the elements as Python floats costs a fraction of a numpy reduction or a BLAS dot on 3 to
+    16 elements."""
+    return math.isfinite(sum(a.ravel().tolist()))
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:

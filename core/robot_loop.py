@@ -639,7 +639,7 @@ class ControlLoop:
             arm_ok = False
             self._device_failed("arm", e, now_s)
         try:
-            self._last_wrench = self._ft.read().as_array()
+            self._last_wrench = self._ft.read_array()
             ft_ok = True
         except Exception as e:  # noqa: BLE001
             self._last_wrench = np.full(6, np.nan)

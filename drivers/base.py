@@ -296,6 +296,12 @@ class ForceTorqueSensor(Device):
         """Latest wrench in the sensor frame, bias removed. Raises DeviceTimeoutError if the
         sensor stopped answering, ProtocolError/SafetyStop on a bad status."""
 
+    def read_array(self) -> np.ndarray:
+        """:meth:`read` as a fresh ``[fx, fy, fz, tx, ty, tz]`` array (N, N*m, sensor frame,
+        bias removed), for the control loop, which keeps no Wrench; a device may answer it
+        without building one. Raises as :meth:`read` does."""
+        return self.read().as_array()
+
     @abstractmethod
     def zero(self) -> None:
         """Take the current reading as the bias (subtracted from later readings)."""

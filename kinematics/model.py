@@ -154,6 +154,12 @@ class UR10Kinematics:
             add(f"peg{i}", _xyz_rpy_matrix((x, y, self.tool.flange_offset_m + self.tool.peg_length_m)))
         self.model = model
         self.data = model.createData()
+        # fk's own workspace: its joint placements stay those of the last q it was given, so
+        # several frames at one q (the control tick asks for tool0, ft_sensor and flange) pay
+        # for the joint placements once. Nothing else writes it (jacobian, ik, and anyone using
+        # ``data`` leave it alone).
+        self._fk_data = model.createData()
+        self._fk_q: bytes | None = None
         self._damp_eye: dict[float, np.ndarray] = {}
         self._base_id = model.getFrameId("base")
         self._ids = {f.name: i for i, f in enumerate(model.frames)}
@@ -190,8 +196,13 @@ class UR10Kinematics:
             return self.T_base_camera.copy()
         pin = self._pin
         fid = self.frame_id(frame)
-        pin.forwardKinematics(self.model, self.data, np.asarray(q_rad, dtype=np.float64))
-        oMf = pin.updateFramePlacement(self.model, self.data, fid)
+        q = np.asarray(q_rad, dtype=np.float64)
+        key = q.tobytes()
+        if key != self._fk_q:
+            self._fk_q = None  # until the placements are those of q (a bad q raises below)
+            pin.forwardKinematics(self.model, self._fk_data, q)
+            self._fk_q = key
+        oMf = pin.updateFramePlacement(self.model, self._fk_data, fid)
         return (self._oMbase_inv * oMf).homogeneous
 
     def jacobian(self, q_rad: np.ndarray, frame: str = "tool0") -> np.ndarray:

@@ -262,7 +262,8 @@ class SimArm(Arm):
         self._q_cmd = q.copy()
         self._safety = SafetyMode.NORMAL
         self.protective_stop_reason = ""
-        self._read_cache: tuple[tuple, ArmState] | None = None
+        self._read_cache: tuple | None = None
+        """(key, stamp, q, dq, pose, safety mode, target q) of the latest read, private copies."""
 
     # -------------------------------------------------------------- lifecycle hooks
 
@@ -404,16 +405,15 @@ class SimArm(Arm):
             key = (w.steps, rm, self._safety)
             c = self._read_cache
             if c is not None and c[0] == key:
-                st = c[1]
-                return ArmState(st.stamp_s, st.q_rad.copy(), st.dq_rad_s.copy(), st.tcp_pose_b, rm,
-                                st.safety_mode, st.target_q_rad.copy())  # type: ignore[union-attr]
+                _, stamp, q, dq, pose, sm, tq = c
+                return ArmState(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
             q, dq = w.joint_state()  # fresh copies, finite (PyBullet state)
             # The pose comes from our own kinematics: no re-validation (Pose.from_matrix_trusted).
             pose = Pose.from_matrix_trusted(w.kinematics.fk(q, "tool0"), "base", "tool0")
             tq = np.array(self._q_cmd, dtype=np.float64)
-            st = ArmState(w.clock.now_s(), q, dq, pose, rm, self._safety, tq)
-            self._read_cache = (key, ArmState(st.stamp_s, q.copy(), dq.copy(), pose, rm, st.safety_mode, tq.copy()))
-            return st
+            stamp, sm = w.clock.now_s(), self._safety
+            self._read_cache = (key, stamp, q.copy(), dq.copy(), pose, sm, tq.copy())
+            return ArmState(stamp, q, dq, pose, rm, sm, tq)
 
     # -------------------------------------------------------------- commands
 
@@ -603,6 +603,12 @@ class SimForceTorque(ForceTorqueSensor):
             w = self.raw()
             w -= self._bias
             return Wrench(self.world.clock.now_s(), w[:3], w[3:], "ft_sensor")
+
+    def read_array(self) -> np.ndarray:
+        with self.world.lock:
+            w = self.raw()
+            w -= self._bias
+            return w
 
     def zero(self) -> None:
         with self.world.lock:

@@ -480,7 +480,8 @@ class SimWorld:
         self._arm: SimArm | None = None
         self._ft: SimForceTorque | None = None
         self._camera: SimCamera | None = None
-        self._q_cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._q_cache: tuple[int, np.ndarray, np.ndarray, tuple] | None = None
+        """(step count, q, dq, the sensor joint's reaction) from one getJointStates per step."""
         self._ft_at_rest: tuple[int, np.ndarray] | None = None  # (step count, reading): see reset()
         self.hosted_contact_cell = None
         """The contact cell this world built (``config.contact_cell``), else None."""
@@ -550,6 +551,7 @@ class SimWorld:
         self._T_root_inertial_inv = np.linalg.inv(_pose_matrix(di[3], di[4]))
         self.joint_ids = [joint_index[n] for n in JOINT_NAMES]
         self.ft_joint = joint_index["ft_sensor_joint"]
+        self._read_ids = [*self.joint_ids, self.ft_joint]  # one state request a step: joints and sensor
         self.flange_link = link_index["end_flange"]
         self.peg_links = [link_index[f"peg{i}"] for i in range(self.kinematics.n_pegs)]
         self._tool_links = [link_index["ft_sensor"], self.flange_link, *self.peg_links]
@@ -824,13 +826,20 @@ class SimWorld:
         """(q_rad, dq_rad_s) of the six arm joints now (cached per physics step; copies)."""
         with self.lock:
             self._check_open()
-            c = self._q_cache
-            if c is None or c[0] != self._steps:
-                st = pb.getJointStates(self.arm_id, self.joint_ids, physicsClientId=self.cid)
-                q = np.array([s[0] for s in st])
-                dq = np.array([s[1] for s in st])
-                c = self._q_cache = (self._steps, q, dq)
+            c = self._joint_readings()
             return c[1].copy(), c[2].copy()
+
+    def _joint_readings(self) -> tuple[int, np.ndarray, np.ndarray, tuple]:
+        """(step count, q, dq, the F/T sensor joint's reaction) now, cached per physics step:
+        one PyBullet state request serves the joint state and the sensor (each request
+        computes the whole multibody's state)."""
+        c = self._q_cache
+        if c is None or c[0] != self._steps:
+            st = pb.getJointStates(self.arm_id, self._read_ids, physicsClientId=self.cid)
+            q = np.array([st[0][0], st[1][0], st[2][0], st[3][0], st[4][0], st[5][0]])
+            dq = np.array([st[0][1], st[1][1], st[2][1], st[3][1], st[4][1], st[5][1]])
+            c = self._q_cache = (self._steps, q, dq, st[6][2])
+        return c
 
     def _apply_drive(self, q_target: np.ndarray | list[float], dq_target: np.ndarray | list[float]) -> None:
         if isinstance(q_target, np.ndarray):
@@ -870,7 +879,7 @@ class SimWorld:
                 if self._contact_model is not None:
                     w += self._contact_wrench_ft
                 return w
-            fx, fy, fz, tx, ty, tz = pb.getJointState(self.arm_id, self.ft_joint, physicsClientId=self.cid)[2]
+            fx, fy, fz, tx, ty, tz = self._joint_readings()[3]
             # PyBullet reports the reaction that the parent exerts on the child (the tool), axes
             # of the child's frame, moment about the child's centre of mass; the tool exerts the
             # opposite on the sensor. Move the moment to the measurement point (link origin):

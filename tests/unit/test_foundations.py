@@ -122,6 +122,24 @@ def test_fake_ft_zero_removes_bias():
     assert np.allclose(w.force_n, [0, 0, -5.0]) and np.allclose(w.torque_nm, 0)
 
 
+def test_read_array_is_read_as_an_array_and_is_refused_as_read_is():
+    """ForceTorqueSensor.read_array (what the control loop reads): the reading as
+    [fx fy fz tx ty tz], a fresh array each time, under the same lifecycle and connection
+    rules as read()."""
+    ft = FakeForceTorque()
+    with pytest.raises(LifecycleError):
+        ft.read_array()
+    ft.activate()
+    ft.wrench = np.array([1.0, 2.0, -9.8, 0.1, 0.0, -0.2])
+    a = ft.read_array()
+    assert np.array_equal(a, ft.read().as_array()) and np.array_equal(a, ft.wrench)
+    a[:] = 0.0
+    assert np.array_equal(ft.read_array(), ft.wrench)
+    ft.disconnect()
+    with pytest.raises(NotConnectedError):
+        ft.read_array()
+
+
 # ----------------------------------------------------------------------------- geometry
 
 

@@ -83,3 +83,28 @@ def test_unknown_frame_is_a_clear_error(ur10):
 def test_two_models_are_independent():
     a, b = UR10Kinematics(), UR10Kinematics()
     assert a.data is not b.data
+
+
+def test_fk_reuses_joint_placements_only_for_the_same_q(ur10):
+    """fk keeps the joint placements of the last q it saw (its own workspace): frames at that q
+    come out as from a fresh model, a new q (even a view or a float32 copy of the old
+    one) or calls of jacobian, ik and pinocchio on ``data`` in between change nothing, and a
+    bad q leaves no stale placements behind."""
+    import pinocchio as pin
+
+    fresh = UR10Kinematics()
+    q1 = np.array([0.1, -1.3, 1.6, -1.9, -1.57, 0.2])
+    q2 = q1 + 0.05
+    for frame in ("tool0", "ft_sensor", "flange", "peg0"):
+        assert np.array_equal(ur10.fk(q1, frame), fresh.fk(q1, frame))
+    ur10.jacobian(q2, "flange")
+    ur10.ik(ur10.fk(q2, "tool0"), q1)
+    pin.forwardKinematics(ur10.model, ur10.data, q2 + 0.3)
+    assert np.array_equal(ur10.fk(q1, "flange"), fresh.fk(q1, "flange"))
+    assert np.array_equal(ur10.fk(q2, "flange"), fresh.fk(q2, "flange"))
+    both = np.stack([q1, q2])
+    assert np.array_equal(ur10.fk(both[0], "ft_sensor"), fresh.fk(q1, "ft_sensor"))
+    assert np.array_equal(ur10.fk(q2.astype(np.float32), "tool0"), fresh.fk(q2.astype(np.float32), "tool0"))
+    with pytest.raises(Exception):  # noqa: B017 - pinocchio's own error type for a wrong size
+        ur10.fk(np.zeros(5), "tool0")
+    assert np.array_equal(ur10.fk(q1, "tool0"), fresh.fk(q1, "tool0"))

@@ -326,3 +326,21 @@ def test_bad_config_rejected() -> None:
         SafetyConfig(workspace_min_b_m=(0, 0, 0), workspace_max_b_m=(1, 1, 0))
     with pytest.raises(ConfigError):
         dataclasses.replace(SafetyConfig(), dq_max_rad_s=(1.0,) * 5)
+
+
+def test_all_finite_on_vectors_and_matrices():
+    """The finiteness check every rule starts from: any NaN or inf, in a vector or a matrix,
+    fails it; finite values pass, large ones included, until their sum overflows."""
+    from pdlor.control._fast import all_finite
+
+    assert all_finite(np.zeros(6)) and all_finite(np.eye(4)) and all_finite(np.array([1e300, -1e300, 1e300]))
+    for bad in (np.nan, np.inf, -np.inf):
+        for i in range(6):
+            v = np.zeros(6)
+            v[i] = bad
+            assert not all_finite(v), v
+        m = np.eye(3)
+        m[2, 1] = bad
+        assert not all_finite(m)
+    assert not all_finite(np.array([np.inf, -np.inf]))  # the sum is NaN, not 0
+    assert not all_finite(np.array([1.5e308, 1.5e308]))  # overflows: counted as not finite

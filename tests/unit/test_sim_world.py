@@ -451,6 +451,37 @@ def test_static_ft_reads_the_payload_weight_in_the_sensor_frame_and_zero_removes
     assert np.linalg.norm(ft.read().force_n) > 1.0
 
 
+def test_one_state_request_per_step_gives_what_pybullet_reports_for_joints_and_sensor(w):
+    """The world asks PyBullet for the arm joints and the sensor joint in one request per
+    physics step: while the arm moves, q, dq and the F/T reading are bit for bit PyBullet's
+    own per-joint answers, and a step later they are the new step's."""
+    import pybullet as pb
+
+    devs = w.devices()
+    ft, arm = devs.ft, devs.arm
+    if ft.lifecycle is Lifecycle.UNCONFIGURED:
+        ft.configure()
+    if ft.lifecycle is not Lifecycle.ACTIVE:
+        ft.activate()
+    q0 = arm.read().q_rad
+    seen = set()
+    for k in range(1, 61):
+        arm.servo_joint(q0 + np.array([0.0, 0.0, 0.0, 0.0, 0.0005 * k, 0.001 * k]))
+        w.step(2)
+        q, dq = w.joint_state()
+        ref = pb.getJointStates(w.arm_id, w.joint_ids, physicsClientId=w.cid)
+        assert np.array_equal(q, [s[0] for s in ref]) and np.array_equal(dq, [s[1] for s in ref])
+        fx, fy, fz, tx, ty, tz = pb.getJointState(w.arm_id, w.ft_joint, physicsClientId=w.cid)[2]
+        cx, cy, cz = w._ft_com_xyz  # noqa: SLF001 - the moment goes to the sensor origin
+        fx, fy, fz = -fx, -fy, -fz
+        expected = np.array((fx, fy, fz, cy * fz - cz * fy - tx, cz * fx - cx * fz - ty, cx * fy - cy * fx - tz))
+        raw = w.ft_raw_ft()
+        assert np.array_equal(raw, expected), (k, raw, expected)
+        assert np.array_equal(ft.read_array(), ft.read().as_array())  # no noise at the defaults
+        seen.add(raw.tobytes())
+    assert len(seen) > 50  # the readings changed from step to step: no stale cache
+
+
 def test_the_ft_reading_right_after_a_reset_is_the_payload_weight_at_the_new_pose(w):
     """PyBullet computes joint reactions only in a step: before one, the sensor would repeat the
     last episode's. A reset's reading is the weight at the new pose, and the physics agrees."""
