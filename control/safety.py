@@ -52,6 +52,11 @@ from typing import Protocol
 
 import numpy as np
 
+try:
+    import cython
+except ImportError:  # only the wheel's build needs Cython (pdlor._native)
+    from pdlor._native import cython_shim as cython
+
 from pdlor.control._fast import all_finite, matrix_to_rotvec
 from pdlor.drivers.base import check_vector
 from pdlor.errors import ConfigError, LimitViolation
@@ -186,6 +191,26 @@ _WRENCH_EMA = 0.3
 
 
 _as6 = check_vector  # float64 (n,), NaN/inf/shape -> LimitViolation (the drivers' own check)
+
+
+@cython.locals(j=cython.Py_ssize_t, x=cython.double)
+def _within(ql: list[float], lo: tuple[float, ...], hi: tuple[float, ...]) -> bool:
+    """``lo[j] <= ql[j] <= hi[j]`` for the six joints (False for a NaN)."""
+    for j in range(6):
+        x = ql[j]
+        if not lo[j] <= x <= hi[j]:
+            return False
+    return True
+
+
+@cython.locals(j=cython.Py_ssize_t, dt=cython.double, t=cython.double)
+def _steps_within(ql: list[float], qn: list[float], dt_s: float, m: tuple[float, ...], tol: float) -> bool:
+    """``|ql[j] - qn[j]| / dt_s <= m[j] * tol`` for the six joints (False for a NaN)."""
+    dt, t = dt_s, tol
+    for j in range(6):
+        if not abs(ql[j] - qn[j]) / dt <= m[j] * t:
+            return False
+    return True
 
 
 class SafetySupervisor:
@@ -397,7 +422,7 @@ class SafetySupervisor:
         (lx, ly, lz), (hx, hy, hz) = self._lo_l, self._hi_l
         for frame in self.cfg.workspace_frames:
             T = self.kin.fk(q, frame)
-            x, y, z = T[0, 3], T[1, 3], T[2, 3]
+            x, y, z = T[:3, 3].tolist()
             if not (lx <= x <= hx and ly <= y <= hy and lz <= z <= hz):
                 p = T[:3, 3]
                 return f"{frame} at {np.round(p, 4).tolist()} m outside the workspace box"
@@ -410,9 +435,14 @@ class SafetySupervisor:
                 return f"joint {j} at {ql[j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}]"
         return None
 
+    @cython.locals(j=cython.Py_ssize_t, v=cython.double, lim=cython.double)
     def _speed_violation(self, dql: list[float]) -> str | None:
         m = self._dqmax_l
-        if all(-m[j] <= dql[j] <= m[j] for j in range(6)):
+        for j in range(6):
+            v, lim = dql[j], m[j]
+            if not -lim <= v <= lim:
+                break
+        else:
             return None
         j = max(range(6), key=lambda i: abs(dql[i]) - m[i])  # the worst joint, as np.argmax
         return f"joint {j} speed {dql[j]:.3f} rad/s over the limit {m[j]:.3f}"
@@ -516,14 +546,13 @@ class SafetySupervisor:
         if q.shape != (6,) or not all_finite(q):
             return "joint command not finite or not 6 values"
         ql = q.tolist()
-        lo, hi = self._qlo_l, self._qhi_l
-        if not all(lo[j] <= ql[j] <= hi[j] for j in range(6)) and not self._no_further_out("joint", q, q_now):
+        if not _within(ql, self._qlo_l, self._qhi_l) and not self._no_further_out("joint", q, q_now):
             return "joint command beyond the joint limits"
         if q_now is not None and dt_s is not None and dt_s > 0.0:
             qn = np.asarray(q_now, dtype=np.float64).tolist()
             m = self._dqmax_l
             tol = 1.0 + 1e-6
-            if not all(abs(ql[j] - qn[j]) / dt_s <= m[j] * tol for j in range(6)):
+            if not _steps_within(ql, qn, dt_s, m, tol):
                 speed = [abs(ql[j] - qn[j]) / dt_s for j in range(6)]
                 j = max(range(6), key=lambda i: speed[i] - m[i])
                 return f"joint command implies {speed[j]:.3f} rad/s on joint {j} (limit {m[j]:.3f})"

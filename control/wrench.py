@@ -26,6 +26,11 @@ from typing import Literal
 
 import numpy as np
 
+try:
+    import cython
+except ImportError:  # only the wheel's build needs Cython (pdlor._native)
+    from pdlor._native import cython_shim as cython
+
 from pdlor.config import check_finite_fields
 from pdlor.control._fast import all_finite, cross3
 from pdlor.errors import ConfigError
@@ -114,6 +119,16 @@ class WrenchProcessor:
         """The last compensated wrench at the sensor origin, sensor axes (for limit checks)."""
         return self._ext_ft.copy()
 
+    @cython.locals(r00=cython.double, r01=cython.double, r02=cython.double, r10=cython.double,
+                   r11=cython.double, r12=cython.double, r20=cython.double, r21=cython.double,
+                   r22=cython.double, gx=cython.double, gy=cython.double, gz=cython.double,
+                   mass=cython.double, fgx=cython.double, fgy=cython.double, fgz=cython.double,
+                   cx=cython.double, cy=cython.double, cz=cython.double, w0=cython.double,
+                   w1=cython.double, w2=cython.double, w3=cython.double, w4=cython.double,
+                   w5=cython.double, b0=cython.double, b1=cython.double, b2=cython.double,
+                   b3=cython.double, b4=cython.double, b5=cython.double, fx=cython.double,
+                   fy=cython.double, fz=cython.double, tx=cython.double, ty=cython.double,
+                   tz=cython.double, rx=cython.double, ry=cython.double, rz=cython.double)
     def process(self, wrench_ft: np.ndarray, R_base_ft: np.ndarray, dt_s: float) -> np.ndarray:
         """Raw sensor wrench (6,) + sensor orientation R_base_ft -> external wrench (6,) at the
         control point in output_axes, filtered when cutoff_hz is set. A non-finite reading

@@ -47,6 +47,35 @@ MODULES = (
 ENV_PURE = "PDLOR_PURE_PYTHON"
 
 
+class _CythonShim:
+    """Stands in for the ``cython`` module where Cython is not installed (it is needed only to
+    build the wheel). A listed module may type the locals of a float-heavy function, written in
+    plain Python, for the compiler::
+
+        try:
+            import cython
+        except ImportError:
+            from pdlor._native import cython_shim as cython
+
+        @cython.locals(i=cython.Py_ssize_t, x=cython.double)
+        def f(...): ...
+
+    Compiled, ``x`` is a C double (IEEE binary64, as a Python float; the build turns off
+    fused multiply-add); run as Python, the decorator does nothing. Only the names used in
+    pdlor are here."""
+
+    double = float
+    Py_ssize_t = int
+    long = int
+
+    @staticmethod
+    def locals(**_types: object):  # noqa: ANN205
+        return lambda f: f
+
+
+cython_shim = _CythonShim()
+
+
 def pure_python_forced() -> bool:
     """Whether ``PDLOR_PURE_PYTHON`` asks for the Python source of every listed module."""
     return os.environ.get(ENV_PURE, "").strip().lower() in ("1", "true", "yes", "on")

@@ -12,6 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+try:
+    import cython
+except ImportError:  # only the wheel's build needs Cython (pdlor._native)
+    from pdlor._native import cython_shim as cython
+
 from pdlor.errors import LimitViolation
 
 
@@ -62,6 +67,10 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     return quat_normalize(np.array(q))
 
 
+@cython.locals(r00=cython.double, r01=cython.double, r02=cython.double, r10=cython.double,
+               r11=cython.double, r12=cython.double, r20=cython.double, r21=cython.double,
+               r22=cython.double, t=cython.double, s=cython.double, x=cython.double,
+               y=cython.double, z=cython.double, w=cython.double, n=cython.double)
 def rotation_to_quat_scalar(T: np.ndarray) -> tuple[float, float, float, float]:
     """Unit quaternion ``(x, y, z, w)`` with ``w >= 0`` of the rotation block of ``T`` (3x3 or
     4x4), in scalar arithmetic (same result as :func:`matrix_to_quat` for a proper rotation

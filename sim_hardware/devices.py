@@ -31,6 +31,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+try:
+    import cython
+except ImportError:  # only the wheel's build needs Cython (pdlor._native)
+    from pdlor._native import cython_shim as cython
+
 from pdlor.drivers.base import (
     Arm,
     ArmLimits,
@@ -67,6 +72,16 @@ _SERVO_FF_TIMEOUT_S = 0.05
 
 
 # ----------------------------------------------------------------------------- motion generators
+
+
+@cython.locals(i=cython.Py_ssize_t, x=cython.double)
+def _outside(q: list[float] | np.ndarray, lo: list[float], hi: list[float]) -> bool:
+    """Whether a joint of ``q`` lies below ``lo`` or above ``hi`` (a NaN does not)."""
+    for i in range(6):
+        x = q[i]
+        if x < lo[i] or x > hi[i]:
+            return True
+    return False
 
 
 class _Hold:
@@ -117,14 +132,21 @@ class _Servo:
         self.accel = float(accel)
         self.blend_s = float(blend_s)
 
+    @cython.locals(gap=cython.double, i=cython.Py_ssize_t, vi=cython.double)
     def command(self, q: np.ndarray, k: int) -> None:
         """A new target ``q`` before physics step ``k``."""
         gap = math.inf if self.k_cmd is None else (k - self.k_cmd) * self.dt
-        qn = [float(x) for x in q]
+        qn = np.asarray(q, dtype=np.float64).tolist()
         if 0.0 < gap <= _SERVO_FF_TIMEOUT_S:
-            v = [(a - b) / gap for a, b in zip(qn, self.q_target, strict=True)]
-            # A target that jumps faster than the joints can move is a step, not a trajectory.
-            ok = all(abs(vi) <= m for vi, m in zip(v, self.dq_max, strict=True))
+            qt, dq_max = self.q_target, self.dq_max
+            v = [0.0] * 6
+            ok = True
+            for i in range(6):
+                vi = (qn[i] - qt[i]) / gap
+                v[i] = vi
+                # A target that jumps faster than the joints can move is a step, not a trajectory.
+                if not abs(vi) <= dq_max[i]:
+                    ok = False
             self.v_ff = v if ok else [0.0] * 6
             self.ff_timeout = min(_SERVO_FF_TIMEOUT_S, 1.5 * gap)
             self.period = gap
@@ -134,6 +156,12 @@ class _Servo:
         self.q_target = qn
         self.k_cmd = k
 
+    @cython.locals(dt=cython.double, since=cython.double, lead=cython.double, blend=cython.double,
+                   amax_dt=cython.double, two_a=cython.double, half_amax_dt=cython.double,
+                   k_brake=cython.double, i=cython.Py_ssize_t, vff=cython.double, target=cython.double,
+                   q_i=cython.double, e=cython.double, ae=cython.double, corr=cython.double,
+                   n=cython.long, vb=cython.double, v_des=cython.double, m=cython.double,
+                   dv=cython.double, v=cython.double, step=cython.double, e_now=cython.double)
     def sample(self, k: int, dt: float) -> tuple[list[float], list[float]]:
         since = math.inf if self.k_cmd is None else (k - self.k_cmd) * dt
         if since > self.ff_timeout:
@@ -143,10 +171,12 @@ class _Servo:
         two_a, half_amax_dt, k_brake = 2.0 * self.accel, 0.5 * amax_dt, 8.0 / (amax_dt * dt)
         qd, vd = self.q_drive, self.v_drive
         q_out, v_out = [0.0] * 6, [0.0] * 6
+        v_ff, q_target, dq_max = self.v_ff, self.q_target, self.dq_max
         for i in range(6):
-            vff = self.v_ff[i]
-            target = self.q_target[i] + vff * lead
-            e = target - (qd[i] + vff * dt)  # gap left after the feed-forward step
+            vff = v_ff[i]
+            q_i = qd[i]
+            target = q_target[i] + vff * lead
+            e = target - (q_i + vff * dt)  # gap left after the feed-forward step
             ae = abs(e)
             corr = ae / blend
             if corr * (corr + amax_dt) > two_a * ae:  # not inside the braking curve's lower bound
@@ -156,18 +186,20 @@ class _Servo:
                 vb = (ae / dt + half_amax_dt * n * (n + 1)) / (n + 1)
                 corr = vb if vb < corr else corr
             v_des = vff + (corr if e >= 0.0 else -corr)
-            m = self.dq_max[i]
+            m = dq_max[i]
             v_des = m if v_des > m else (-m if v_des < -m else v_des)
-            dv = v_des - vd[i]
+            v = vd[i]
+            dv = v_des - v
             dv = amax_dt if dv > amax_dt else (-amax_dt if dv < -amax_dt else dv)
-            v = vd[i] + dv
+            v = v + dv
             step = v * dt
-            e_now = target - qd[i]
+            e_now = target - q_i
             if vff == 0.0 and abs(step) > abs(e_now) and step * e_now > 0.0:
                 # never step past a still target; the speed stays that of the step (0 only on
                 # the next one), as every other step's
-                step, v = e_now, e_now / dt
-            q_out[i] = qd[i] + step
+                step = e_now
+                v = e_now / dt
+            q_out[i] = q_i + step
             v_out[i] = v
         self.q_drive, self.v_drive = q_out, v_out
         return q_out, v_out
@@ -307,8 +339,7 @@ class SimArm(Arm):
             self._enter_protective_stop("joint position limit reached", None)
             gen = self._gen
         q, dq = gen.sample(k, dt_s)
-        lo, hi = self._q_min_l, self._q_max_l
-        if any(x < lo[i] or x > hi[i] for i, x in enumerate(q)):
+        if _outside(q, self._q_min_l, self._q_max_l):
             # A speed command that began too fast, too near a limit to stop before it.
             q = np.clip(np.asarray(q, dtype=np.float64), self._q_min, self._q_max)
             self._enter_protective_stop("joint position limit reached", q)
@@ -407,13 +438,16 @@ class SimArm(Arm):
             if c is not None and c[0] == key:
                 _, stamp, q, dq, pose, sm, tq = c
                 return ArmState(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
-            q, dq = w.joint_state()  # fresh copies, finite (PyBullet state)
+            w._check_open()
+            _, q, dq, _ = w._joint_readings()  # the world's own arrays, finite (PyBullet state)
             # The pose comes from our own kinematics: no re-validation (Pose.from_matrix_trusted).
             pose = Pose.from_matrix_trusted(w.kinematics.fk(q, "tool0"), "base", "tool0")
             tq = np.array(self._q_cmd, dtype=np.float64)
             stamp, sm = w.clock.now_s(), self._safety
-            self._read_cache = (key, stamp, q.copy(), dq.copy(), pose, sm, tq.copy())
-            return ArmState(stamp, q, dq, pose, rm, sm, tq)
+            # The cache keeps the world's arrays (never written: each step replaces them), the
+            # caller gets copies.
+            self._read_cache = (key, stamp, q, dq, pose, sm, tq)
+            return ArmState(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
 
     # -------------------------------------------------------------- commands
 

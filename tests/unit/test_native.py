@@ -114,3 +114,16 @@ def test_compiled_and_python_source_run_an_episode_bit_for_bit_alike():
     assert compiled["peak_f_n"] > 1.0  # the pegs touched the rack: contact code ran
     assert compiled["digest"] == source["digest"]
     assert compiled["peak_f_n"] == source["peak_f_n"]
+
+
+def test_the_cython_shim_leaves_a_function_as_it_is():
+    """Without Cython (a user's install of the wheel runs the compiled modules; a source run
+    without Cython imports the shim) the type hints change nothing."""
+    shim = _native.cython_shim
+
+    def f(x, y):  # noqa: ANN001, ANN202
+        return x / y
+
+    g = shim.locals(x=shim.double, y=shim.double, i=shim.Py_ssize_t, n=shim.long)(f)
+    assert g is f and g(1, 4) == 0.25
+    assert shim.double is float and shim.Py_ssize_t is int and shim.long is int
