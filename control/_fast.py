@@ -9,13 +9,23 @@ import numpy as np
 
 from pdlor.geometry import rotation_to_quat_scalar
 
+_F64 = np.dtype(np.float64)
+
+
+def as_f64(a: object) -> np.ndarray:
+    """``np.asarray(a, dtype=np.float64)``, returning ``a`` itself without the call when it
+    already is a float64 ndarray (the call costs more than the check on the 500 Hz path)."""
+    if type(a) is np.ndarray and a.dtype is _F64:  # type: ignore[union-attr]
+        return a  # type: ignore[return-value]
+    return np.asarray(a, dtype=np.float64)
+
 
 def all_finite(a: np.ndarray) -> bool:
     """True when every element is finite (conservative: elements whose sum overflows, beyond
     about 1e308, also count as non-finite). A NaN or an inf makes the sum NaN or inf; summing
     the elements as Python floats costs a fraction of a numpy reduction or a BLAS dot on 3 to
     16 elements."""
-    return math.isfinite(sum(a.ravel().tolist()))
+    return math.isfinite(sum(a.tolist() if a.ndim == 1 else a.ravel().tolist()))
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from pdlor.config import check_finite_fields
 from pdlor.control import _fast
-from pdlor.control._fast import all_finite
+from pdlor.control._fast import all_finite, as_f64
 from pdlor.control.admittance import AdmittanceConfig, AdmittanceController
 from pdlor.control.pd_force import PdForceConfig, PdForceController
 from pdlor.control.safety import SafetyConfig, SafetySupervisor, SafetyVerdict
@@ -651,7 +651,7 @@ class ControlPipeline:
         ``wrench_ft``: the raw sensor Wrench (or a (6,) array) in the ft_sensor frame."""
         dt = self.cfg.control_dt_s
         q_meas = getattr(arm_state, "q_rad", None)
-        q_meas = _NAN6 if q_meas is None else np.asarray(q_meas, dtype=np.float64)
+        q_meas = _NAN6 if q_meas is None else as_f64(q_meas)
         state_ok = q_meas.shape == (6,) and all_finite(q_meas)
         if not self._initialized:
             if not state_ok:
@@ -663,7 +663,7 @@ class ControlPipeline:
             w_raw = wrench_ft.as_array() if hasattr(wrench_ft, "as_array") else np.asarray(wrench_ft, float)
         except (TypeError, ValueError):
             w_raw = np.full(6, np.nan)
-        w_raw = np.asarray(w_raw, dtype=np.float64)
+        w_raw = as_f64(w_raw)
         w_ok = w_raw.shape == (6,) and all_finite(w_raw)
         w_ctrl = None
         if state_ok and w_ok:

@@ -57,7 +57,7 @@ try:
 except ImportError:  # only the wheel's build needs Cython (pdlor._native)
     from pdlor._native import cython_shim as cython
 
-from pdlor.control._fast import all_finite, matrix_to_rotvec
+from pdlor.control._fast import all_finite, as_f64, matrix_to_rotvec
 from pdlor.drivers.base import check_vector
 from pdlor.errors import ConfigError, LimitViolation
 
@@ -496,10 +496,10 @@ class SafetySupervisor:
         (and optionally ``safety_mode``); ``wrench`` is the compensated external wrench
         [N; N*m] (None skips the force rules). Never raises for bad values: they stop."""
         q = getattr(arm_state, "q_rad", None)
-        q = _NAN6 if q is None else np.asarray(q, dtype=np.float64)
+        q = _NAN6 if q is None else as_f64(q)
         dq_raw = getattr(arm_state, "dq_rad_s", None)
-        dq = None if dq_raw is None else np.asarray(dq_raw, dtype=np.float64)
-        w = None if wrench is None else np.asarray(wrench, dtype=np.float64)
+        dq = None if dq_raw is None else as_f64(dq_raw)
+        w = None if wrench is None else as_f64(wrench)
         mode = getattr(arm_state, "safety_mode", None)
         cause = self._state_violation(q, dq, w, mode)
         self._active = cause
@@ -542,14 +542,14 @@ class SafetySupervisor:
         In RECOVERY from a joint-limit or workspace violation, a command beyond the limits or
         outside the box is accepted when it is no further out than ``q_now`` (None: the arm at
         the latest check), i.e. on the way back."""
-        q = np.asarray(q_cmd, dtype=np.float64)
+        q = as_f64(q_cmd)
         if q.shape != (6,) or not all_finite(q):
             return "joint command not finite or not 6 values"
         ql = q.tolist()
         if not _within(ql, self._qlo_l, self._qhi_l) and not self._no_further_out("joint", q, q_now):
             return "joint command beyond the joint limits"
         if q_now is not None and dt_s is not None and dt_s > 0.0:
-            qn = np.asarray(q_now, dtype=np.float64).tolist()
+            qn = as_f64(q_now).tolist()
             m = self._dqmax_l
             tol = 1.0 + 1e-6
             if not _steps_within(ql, qn, dt_s, m, tol):

@@ -50,7 +50,7 @@ from ruckig import (
 )
 
 from pdlor.config import check_finite_fields
-from pdlor.control._fast import all_finite
+from pdlor.control._fast import all_finite, as_f64
 from pdlor.control.safety import UR10_DQ_MAX_RAD_S
 from pdlor.errors import ConfigError, LimitViolation
 
@@ -293,7 +293,7 @@ class JointSmoother:
     def _check_target(self, q_target_rad: np.ndarray, op: str) -> np.ndarray | None:
         if not self.initialized:
             raise LimitViolation(f"JointSmoother.{op} before reset()")
-        tgt = np.asarray(q_target_rad, dtype=np.float64)
+        tgt = as_f64(q_target_rad)
         if tgt.shape != (6,) or not all_finite(tgt):
             return None
         return tgt

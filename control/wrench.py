@@ -32,7 +32,7 @@ except ImportError:  # only the wheel's build needs Cython (pdlor._native)
     from pdlor._native import cython_shim as cython
 
 from pdlor.config import check_finite_fields
-from pdlor.control._fast import all_finite, cross3
+from pdlor.control._fast import all_finite, as_f64, cross3
 from pdlor.errors import ConfigError
 from pdlor.geometry import rotvec_to_matrix
 
@@ -133,7 +133,7 @@ class WrenchProcessor:
         """Raw sensor wrench (6,) + sensor orientation R_base_ft -> external wrench (6,) at the
         control point in output_axes, filtered when cutoff_hz is set. A non-finite reading
         returns the last output unchanged (the caller's safety check sees the NaN)."""
-        w = np.asarray(wrench_ft, dtype=np.float64)
+        w = as_f64(wrench_ft)
         R = np.asarray(R_base_ft, dtype=np.float64)
         if w.shape != (6,) or R.shape != (3, 3) or not all_finite(w) or not all_finite(R):
             return self._out.copy()

@@ -69,6 +69,9 @@ def _xyz_rpy_matrix(xyz: tuple[float, float, float], rpy: tuple[float, float, fl
     return T
 
 
+_F64 = np.dtype(np.float64)
+
+
 @dataclass(frozen=True)
 class ToolGeometry:
     """What is mounted on tool0, along tool0's z axis (metres)."""
@@ -195,8 +198,10 @@ class UR10Kinematics:
         if frame == "camera_color_optical":
             return self.T_base_camera.copy()
         pin = self._pin
-        fid = self.frame_id(frame)
-        q = np.asarray(q_rad, dtype=np.float64)
+        fid = self._ids.get(frame)
+        if fid is None:
+            fid = self.frame_id(frame)  # raises ConfigError
+        q = q_rad if type(q_rad) is np.ndarray and q_rad.dtype is _F64 else np.asarray(q_rad, dtype=np.float64)
         key = q.tobytes()
         if key != self._fk_q:
             self._fk_q = None  # until the placements are those of q (a bad q raises below)

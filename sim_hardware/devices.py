@@ -464,7 +464,7 @@ class SimArm(Arm):
             vals = a.tolist()
             if not math.isfinite(sum(vals)) and not all(math.isfinite(x) for x in vals):
                 raise LimitViolation(f"{name}: contains NaN or inf: {a}")
-            if all(lo[i] <= x <= hi[i] for i, x in enumerate(vals)):
+            if not _outside(vals, lo, hi):
                 return a
         else:
             a = check_vector(name, q)
