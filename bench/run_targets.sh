@@ -47,6 +47,12 @@ run loop_spin_nowake  "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002 -
 run loop_sleep_nowake "$PY" bench/bench_loop.py --duration-s 20 --cpu-wake-latency-us -1
 run roundtrip_nowake  "$PY" bench/bench_roundtrip.py --cpu-wake-latency-us -1
 run roundtrip_spin_nowake "$PY" bench/bench_roundtrip.py --client-wait spin --cpu-wake-latency-us -1
+# The same with every control-tick module loaded from its Python source instead of compiled
+# (core/_native.py): what the wheel's Cython build changes
+run loop_spin_pure    env PDLOR_PURE_PYTHON=1 "$PY" bench/bench_loop.py --duration-s 20 --spin-s 0.002
+run roundtrip_pure    env PDLOR_PURE_PYTHON=1 "$PY" bench/bench_roundtrip.py
+run control_tick_pure env PDLOR_PURE_PYTHON=1 "$PY" bench/bench_control_tick.py
+run lockstep_pure     env PDLOR_PURE_PYTHON=1 "$PY" bench/bench_lockstep.py
 # Lockstep without busy-waiting for the next step and without the PM QoS request: what
 # lockstep_spin_s = 0.002 and cpu_wake_latency_us = 0 (the defaults) change
 run lockstep_nospin "$PY" bench/bench_lockstep.py --lockstep-spin-s 0 --cpu-wake-latency-us -1
