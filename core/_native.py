@@ -3,10 +3,12 @@
 The control tick (devices, pipeline, safety, the simulated world and arm) runs 500 times a
 second of simulated time, and in lockstep as fast as it can: its cost is the interpreter's,
 spread over many small functions. ``setup.py`` compiles the modules listed in ``MODULES``
-(plain Python, unchanged, no type declarations) into extension modules when Cython is
-installed at build time; the ``.py`` files ship beside them, and a failed compile leaves a
-module in Python. The results are the same bit for bit
-(``tests/unit/test_native.py``), only faster.
+(plain Python; a few float kernels type their locals with ``@cython.locals``, which does
+nothing as Python, see ``_CythonShim``) into extension modules when Cython is installed at
+build time; the ``.py`` files ship beside them, and a failed compile leaves a module in
+Python. The results are the same bit for bit (``tests/unit/test_native.py``). Compiled code
+is faster on warm caches (lockstep) and slower after an idle wait (the realtime loop's): the
+README's Development section has both figures.
 
 ``PDLOR_PURE_PYTHON=1`` in the environment, before ``pdlor`` is first imported, loads every
 listed module from its source instead: for debuggers, profilers (line_profiler, cProfile see

@@ -295,7 +295,8 @@ class SimArm(Arm):
         self._safety = SafetyMode.NORMAL
         self.protective_stop_reason = ""
         self._read_cache: tuple | None = None
-        """(key, stamp, q, dq, pose, safety mode, target q) of the latest read, private copies."""
+        """(key, stamp, q, dq, pose, safety mode, target q) of the latest read: q and dq are the
+        world's per-step arrays (never written), target q a private copy."""
 
     # -------------------------------------------------------------- lifecycle hooks
 
