@@ -107,17 +107,29 @@ def install_source_finder() -> None:
 def is_compiled(module: object) -> bool:
     """Whether an imported module is an extension module (its file ends in an extension
     suffix such as ``.cpython-311-x86_64-linux-gnu.so``)."""
-    origin = getattr(module, "__file__", None) or ""
-    return origin.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+    return _is_extension(getattr(module, "__file__", None) or "")
+
+
+def _is_extension(path: str) -> bool:
+    return path.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+
+
+def _origin(name: str) -> str:
+    """The file a listed module runs from: the imported module's, else the one an import
+    would load now (found, not imported: PyBullet, say, is not loaded for this)."""
+    mod = sys.modules.get(name)
+    if mod is not None:
+        return getattr(mod, "__file__", None) or ""
+    spec = importlib.util.find_spec(name)
+    return (spec.origin or "") if spec is not None else ""
 
 
 def status() -> dict[str, object]:
-    """Which listed modules run compiled, imports them all: ``compiled`` and ``source`` (dotted
-    names), and ``pure_python_forced``."""
+    """Which listed modules run compiled (imported) or would (not yet imported): ``compiled``
+    and ``source`` (dotted names), and ``pure_python_forced``."""
     compiled, source = [], []
     for name in MODULES:
-        mod = importlib.import_module(name)
-        (compiled if is_compiled(mod) else source).append(name)
+        (compiled if _is_extension(_origin(name)) else source).append(name)
     return {"compiled": compiled, "source": source, "pure_python_forced": pure_python_forced()}
 
 

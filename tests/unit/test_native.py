@@ -72,14 +72,31 @@ def test_every_listed_module_exists_and_ships_its_source():
         assert src.is_file(), f"{name}: no {src} beside {spec.origin} (PDLOR_PURE_PYTHON needs it)"
 
 
-def test_status_says_what_each_imported_module_is():
-    s = _native.status()
-    assert sorted(s["compiled"] + s["source"]) == sorted(_native.MODULES)
+def test_status_says_what_each_module_runs_from_before_and_after_its_import():
+    """status() names the file each listed module would load before it is imported (found,
+    not imported) and the one it did load after; both agree with the module's __file__."""
+    before = _native.status()
     for name in _native.MODULES:
-        mod = sys.modules[name]
+        mod = importlib.import_module(name)
         suffix_ext = mod.__file__.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
-        assert (name in s["compiled"]) == suffix_ext, (name, mod.__file__)
-    assert _native.summary().startswith(f"{len(s['compiled'])} of {len(_native.MODULES)} ")
+        assert _native.is_compiled(mod) == suffix_ext
+        assert (name in before["compiled"]) == suffix_ext, (name, mod.__file__)
+    after = _native.status()
+    assert after == before and sorted(after["compiled"] + after["source"]) == sorted(_native.MODULES)
+    assert _native.summary().startswith(f"{len(after['compiled'])} of {len(_native.MODULES)} ")
+
+
+def test_pdlor_version_reports_without_loading_the_simulator():
+    """``pdlor --version`` finds the modules without importing them: PyBullet stays unloaded
+    (its import prints a banner) and the line says how many run compiled."""
+    code = ("import sys; from pdlor import cli; cli.main(['--version']); "
+            "print('pybullet' in sys.modules, 'pdlor.sim_hardware.world' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=REPO / "tests")
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert lines[-1] == "False False" and "pybullet build time" not in out.stdout
+    assert lines[0].startswith(f"pdlor {pdlor.__version__}: ") and f"of {len(_native.MODULES)} control-tick" in lines[0]
 
 
 @pytest.mark.skipif(not INSTALLED, reason="pdlor runs from this checkout (editable install): nothing is compiled")
