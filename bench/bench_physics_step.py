@@ -6,10 +6,9 @@ Prints the wall time of one ``stepSimulation`` (us, the mean over ``--steps`` st
 three) of the daemon's world with the arm holding still:
 * as built, then with the constraint solver's iteration cap at 50, 20 and 10 (it stops early
   when the residual is small, so the cap hardly matters for a free arm);
-* the arm's URDF alone in an empty world, as loaded (6 joints + 5 fixed tool links) and with
-  PyBullet's URDF_MERGE_FIXED_LINKS (the tool links folded into wrist 3): the cost of the
-  fixed links. The world keeps them: the F/T sensor is the reaction at the fixed sensor joint,
-  and the camera's segmentation labels each peg by its link.
+* the arm's URDF alone in an empty world, as loaded (6 joints + the tool, one fixed link) and
+  with PyBullet's URDF_MERGE_FIXED_LINKS (the tool folded into wrist 3): the cost of the last
+  fixed link. The world keeps it: the F/T sensor is the reaction at the fixed sensor joint.
 This bounds the lockstep speed: two steps per 500 Hz tick.
 """
 

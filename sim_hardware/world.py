@@ -296,64 +296,110 @@ def _pq(T: np.ndarray) -> tuple[list[float], list[float]]:
     return T[:3, 3].tolist(), matrix_to_quat(T[:3, :3]).tolist()
 
 
+def _tool_meshes(cfg: SimWorldConfig) -> tuple[Path, Path, Path]:
+    """OBJ files of the sensor body, the end flange and one peg, each in its own frame."""
+    g = cfg.tool_geometry
+    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
+    return (write_obj(cylinder(_SENSOR_RADIUS_M, -g.ft_offset_m, g.ft_offset_m), "ft_sensor"),
+            write_obj(cylinder(cfg.flange_radius_m, -flange_h, 0.0, 64), "end_flange"),
+            write_obj(cylinder(cfg.peg_diameter_m / 2.0, -g.peg_length_m, 0.0, 32), "peg"))
+
+
+_SENSOR_RADIUS_M = 0.0225
+
+
+def _tool_frames(cfg: SimWorldConfig) -> dict[str, np.ndarray]:
+    """``T_ft_sensor_frame`` of the end flange (peg face) and of each peg (tip)."""
+    g = cfg.tool_geometry
+    d_f = g.flange_offset_m - g.ft_offset_m  # sensor frame to the peg face, along z
+    out = {"end_flange": rpy_matrix((0.0, 0.0, d_f), (0.0, 0.0, 0.0))}
+    for i, (x, y) in enumerate(g.peg_positions_m):
+        out[f"peg{i}"] = rpy_matrix((x, y, d_f + g.peg_length_m), (0.0, 0.0, 0.0))
+    return out
+
+
+def _tool_inertia(cfg: SimWorldConfig) -> tuple[float, np.ndarray, np.ndarray]:
+    """Mass (kg), centre of mass (m) and inertia tensor about it (kg*m^2) of the rigid tool that
+    hangs on the sensor joint: the sensor's outer half, the end flange and the pegs, axes and
+    origin of the ``ft_sensor`` frame. Each part is a solid cylinder about z."""
+    g = cfg.tool_geometry
+    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
+    d_f = g.flange_offset_m - g.ft_offset_m
+    rp, L = cfg.peg_diameter_m / 2.0, g.peg_length_m
+    parts = [(cfg.ft_body_mass_kg, (0.0, 0.0, g.ft_offset_m / 2.0), _SENSOR_RADIUS_M, g.ft_offset_m),
+             (cfg.flange_mass_kg, (0.0, 0.0, d_f - flange_h / 2.0), cfg.flange_radius_m, flange_h)]
+    parts += [(cfg.peg_mass_kg, (x, y, d_f + L / 2.0), rp, L) for x, y in g.peg_positions_m]
+    mass = sum(p[0] for p in parts)
+    com = sum(m * np.asarray(c) for m, c, _, _ in parts) / mass
+    inertia = np.zeros((3, 3))
+    for m, c, r, h in parts:
+        d = np.asarray(c) - com
+        ixx = m * (3.0 * r * r + h * h) / 12.0
+        inertia += np.diag((ixx, ixx, m * r * r / 2.0)) + m * (float(d @ d) * np.eye(3) - np.outer(d, d))
+    return mass, com, inertia
+
+
+def tool_frame_links(cfg: SimWorldConfig) -> tuple[str, ...]:
+    """The tool's links that the physics model folds into the sensor's outer link,
+    ``end_flange`` and ``peg<i>``: the tool beyond the sensing element is one rigid body, and
+    every fixed link of a PyBullet multibody costs time in each step (the end flange and three
+    pegs were about a quarter of the arm's step). :meth:`SimWorld.link_pose_b` answers for
+    their frames, and the camera draws them as visual bodies that follow the sensor link, so
+    that segmentation still tells each peg."""
+    return ("end_flange", *(f"peg{i}" for i in range(len(cfg.tool_geometry.peg_positions_m))))
+
+
 def _tool_urdf(cfg: SimWorldConfig) -> str:
-    """URDF snippet appended to the UR10: tool0 -> ft_sensor -> end_flange -> pegs."""
+    """URDF snippet appended to the UR10: tool0 -> ft_sensor (the sensor's outer half, the end
+    flange and the pegs: one rigid body, collision shapes of the flange and the pegs) and the
+    frame-only links end_flange and peg<i>, which the physics model leaves out."""
     g = cfg.tool_geometry
     c = CLASS_COLOURS_RGBA
 
     def rgba(name: str) -> str:
         return " ".join(f"{v:.3f}" for v in c[name])
 
-    def cyl_inertia(m: float, r: float, h: float) -> str:
-        ixx = m * (3 * r * r + h * h) / 12.0
-        izz = m * r * r / 2.0
-        return f'<inertia ixx="{ixx:.9g}" iyy="{ixx:.9g}" izz="{izz:.9g}" ixy="0" ixz="0" iyz="0"/>'
+    def xyz(T: np.ndarray) -> str:
+        return " ".join(f"{v:.17g}" for v in T[:3, 3])
 
-    sensor_h = 2.0 * g.ft_offset_m  # sensor body straddles its measurement plane
-    flange_h = g.flange_offset_m - sensor_h
+    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
     if flange_h <= 0.002:
         raise ConfigError("ToolGeometry: flange_offset_m must exceed 2*ft_offset_m + 2 mm")
-    sensor_r = 0.0225
     rf = cfg.flange_radius_m
     rp = cfg.peg_diameter_m / 2.0
     L = g.peg_length_m
-    sensor_mesh = write_obj(cylinder(sensor_r, -g.ft_offset_m, g.ft_offset_m), "ft_sensor")
-    flange_mesh = write_obj(cylinder(rf, -flange_h, 0.0, 64), "end_flange")
-    peg_mesh = write_obj(cylinder(rp, -L, 0.0, 32), "peg")
+    sensor_mesh, _, _ = _tool_meshes(cfg)
+    frames = _tool_frames(cfg)
+    mass, com, inertia = _tool_inertia(cfg)
+    (ixx, ixy, ixz), (_, iyy, iyz), (_, _, izz) = inertia.tolist()
+    collisions = f"""
+    <collision><origin xyz="{xyz(frames['end_flange'] @ rpy_matrix((0, 0, -flange_h / 2), (0, 0, 0)))}"/>
+      <geometry><cylinder radius="{rf}" length="{flange_h:.17g}"/></geometry></collision>"""
+    for i in range(len(g.peg_positions_m)):
+        collisions += f"""
+    <collision><origin xyz="{xyz(frames[f'peg{i}'] @ rpy_matrix((0, 0, -L / 2), (0, 0, 0)))}"/>
+      <geometry><cylinder radius="{rp:.17g}" length="{L:.17g}"/></geometry></collision>"""
     # Link frames: ft_sensor at the measurement plane; end_flange at the peg face; pegs at tips.
     s = f"""
   <link name="ft_sensor">
-    <inertial><origin xyz="0 0 {g.ft_offset_m / 2:.9g}"/><mass value="{cfg.ft_body_mass_kg:.9g}"/>
-      {cyl_inertia(cfg.ft_body_mass_kg, sensor_r, g.ft_offset_m)}</inertial>
+    <inertial><origin xyz="{' '.join(f'{v:.17g}' for v in com)}"/><mass value="{mass:.17g}"/>
+      <inertia ixx="{ixx:.17g}" iyy="{iyy:.17g}" izz="{izz:.17g}" ixy="{ixy:.17g}" ixz="{ixz:.17g}" iyz="{iyz:.17g}"/></inertial>
     <visual><origin xyz="0 0 0"/><geometry><mesh filename="{sensor_mesh}"/></geometry>
-      <material name="pdlor_sensor"><color rgba="{rgba('sensor')}"/></material></visual>
+      <material name="pdlor_sensor"><color rgba="{rgba('sensor')}"/></material></visual>{collisions}
   </link>
   <joint name="ft_sensor_joint" type="fixed">
     <parent link="tool0"/><child link="ft_sensor"/><origin xyz="0 0 {g.ft_offset_m:.9g}" rpy="0 0 0"/>
   </joint>
-  <link name="end_flange">
-    <inertial><origin xyz="0 0 {-flange_h / 2:.9g}"/><mass value="{cfg.flange_mass_kg:.9g}"/>
-      {cyl_inertia(cfg.flange_mass_kg, rf, flange_h)}</inertial>
-    <visual><origin xyz="0 0 0"/><geometry><mesh filename="{flange_mesh}"/></geometry>
-      <material name="pdlor_flange"><color rgba="{rgba('flange')}"/></material></visual>
-    <collision><origin xyz="0 0 {-flange_h / 2:.9g}"/><geometry><cylinder radius="{rf}" length="{flange_h:.9g}"/></geometry></collision>
-  </link>
+  <link name="end_flange"/>
   <joint name="end_flange_joint" type="fixed">
-    <parent link="ft_sensor"/><child link="end_flange"/>
-    <origin xyz="0 0 {g.flange_offset_m - g.ft_offset_m:.9g}" rpy="0 0 0"/>
+    <parent link="ft_sensor"/><child link="end_flange"/><origin xyz="{xyz(frames['end_flange'])}" rpy="0 0 0"/>
   </joint>
 """
     for i, (x, y) in enumerate(g.peg_positions_m):
         s += f"""
-  <link name="peg{i}">
-    <inertial><origin xyz="0 0 {-L / 2:.9g}"/><mass value="{cfg.peg_mass_kg:.9g}"/>
-      {cyl_inertia(cfg.peg_mass_kg, rp, L)}</inertial>
-    <visual><origin xyz="0 0 0"/><geometry><mesh filename="{peg_mesh}"/></geometry>
-      <material name="pdlor_peg"><color rgba="{rgba('peg')}"/></material></visual>
-    <collision><origin xyz="0 0 {-L / 2:.9g}"/><geometry><cylinder radius="{rp:.9g}" length="{L:.9g}"/></geometry></collision>
-  </link>
+  <link name="peg{i}"/>
   <joint name="peg{i}_joint" type="fixed">
-    <parent link="end_flange"/><child link="peg{i}"/><origin xyz="{x:.9g} {y:.9g} {L:.9g}" rpy="0 0 0"/>
+    <parent link="end_flange"/><child link="peg{i}"/><origin xyz="{x:.17g} {y:.17g} {L:.17g}" rpy="0 0 0"/>
   </joint>
 """
     return s
@@ -426,12 +472,12 @@ def _lean_urdf(text: str, drop: tuple[str, ...] = FRAME_ONLY_LINKS) -> tuple[str
 
 def _arm_urdf(cfg: SimWorldConfig) -> tuple[Path, dict[str, tuple[str, np.ndarray]]]:
     """The physics model's URDF (UR10 + tool, frame-only links left out) and the left-out
-    frames (see :data:`FRAME_ONLY_LINKS`)."""
+    frames (see :data:`FRAME_ONLY_LINKS` and :func:`tool_frame_links`)."""
     text = resolved_urdf_path().read_text()
     end = text.rfind("</robot>")
     if end < 0:
         raise ConfigError("UR10 URDF has no </robot> tag")
-    text, frames = _lean_urdf(text[:end] + _tool_urdf(cfg) + text[end:])
+    text, frames = _lean_urdf(text[:end] + _tool_urdf(cfg) + text[end:], FRAME_ONLY_LINKS + tool_frame_links(cfg))
     out = Path(tempfile.gettempdir()) / f"pdlor_ur10_tool_{abs(hash(text))}.urdf"
     if not out.exists() or out.read_text() != text:
         tmp = out.with_suffix(f".{threading.get_ident()}.tmp")
@@ -552,19 +598,21 @@ class SimWorld:
         self.joint_ids = [joint_index[n] for n in JOINT_NAMES]
         self.ft_joint = joint_index["ft_sensor_joint"]
         self._read_ids = [*self.joint_ids, self.ft_joint]  # one state request a step: joints and sensor
-        self.flange_link = link_index["end_flange"]
-        self.peg_links = [link_index[f"peg{i}"] for i in range(self.kinematics.n_pegs)]
-        self._tool_links = [link_index["ft_sensor"], self.flange_link, *self.peg_links]
+        self.tool_link = link_index["ft_sensor"]
+        """The rigid tool beyond the sensing element: sensor half, end flange and pegs."""
         for j in range(pb.getNumJoints(self.arm_id, physicsClientId=cid)):
             pb.changeDynamics(self.arm_id, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                               physicsClientId=cid)
             pb.setJointMotorControl2(self.arm_id, j, pb.VELOCITY_CONTROL, force=0.0, physicsClientId=cid)
         pb.enableJointForceTorqueSensor(self.arm_id, self.ft_joint, True, physicsClientId=cid)
         # Centre of mass of the sensor link in its frame (ft_sensor): PyBullet's reaction moment
-        # is taken about it.
-        self._ft_com_offset = np.asarray(
-            pb.getDynamicsInfo(self.arm_id, self.ft_joint, physicsClientId=cid)[3], dtype=np.float64)
+        # is taken about it, axes of the link's inertial frame, which PyBullet turns onto the
+        # principal axes of inertia (the identity here unless the pegs make the tool lopsided).
+        di = pb.getDynamicsInfo(self.arm_id, self.ft_joint, physicsClientId=cid)
+        self._ft_com_offset = np.asarray(di[3], dtype=np.float64)
         self._ft_com_xyz = tuple(float(v) for v in self._ft_com_offset)
+        R_inertial = quat_to_matrix(np.asarray(di[4], dtype=np.float64))
+        self._ft_R_link_inertial = None if np.allclose(R_inertial, np.eye(3), rtol=0.0, atol=1e-15) else R_inertial
         parent = {j: pb.getJointInfo(self.arm_id, j, physicsClientId=cid)[16]
                   for j in range(pb.getNumJoints(self.arm_id, physicsClientId=cid))}
         sub = {self.ft_joint}
@@ -572,9 +620,17 @@ class SimWorld:
             if parent[j] in sub:
                 sub.add(j)
         self._ft_subtree = sorted(sub - {self.ft_joint})
-        self._labels[(self.arm_id, self.flange_link)] = ("flange", "end_flange")
-        for i, li in enumerate(self.peg_links):
-            self._labels[(self.arm_id, li)] = ("peg", f"peg{i}")
+        # What the camera sees of the tool beyond the sensor: visual bodies (no collision, no
+        # mass) that follow the sensor link, posed before each render (_pose_tool_visuals).
+        _, flange_mesh, peg_mesh = _tool_meshes(cfg)
+        self._tool_visuals: list[tuple[int, np.ndarray]] = []
+        for name, T_ft_frame in _tool_frames(cfg).items():
+            label, mesh = ("flange", flange_mesh) if name == "end_flange" else ("peg", peg_mesh)
+            vis = pb.createVisualShape(pb.GEOM_MESH, fileName=str(mesh), rgbaColor=CLASS_COLOURS_RGBA[label],
+                                       physicsClientId=cid)
+            bid = pb.createMultiBody(0.0, -1, vis, useMaximalCoordinates=True, physicsClientId=cid)
+            self._tool_visuals.append((bid, T_ft_frame))
+            self._labels[(bid, -1)] = (label, name)
         self._forces = list(cfg.joint_force_limit_nm)
         self._kp = [cfg.joint_position_gain] * 6
         self._kd = [cfg.joint_velocity_gain] * 6
@@ -810,11 +866,9 @@ class SimWorld:
             self._contact_model = model
             self._contact_wrench_ft = np.zeros(6)
             enable = 0 if model is not None else 1
-            for li in self._tool_links:
-                for bid in self.tool_ids:
-                    nl = pb.getNumJoints(bid, physicsClientId=self.cid)
-                    for lj in range(-1, nl):
-                        pb.setCollisionFilterPair(self.arm_id, bid, li, lj, enable, physicsClientId=self.cid)
+            for bid in self.tool_ids:
+                for lj in range(-1, pb.getNumJoints(bid, physicsClientId=self.cid)):
+                    pb.setCollisionFilterPair(self.arm_id, bid, self.tool_link, lj, enable, physicsClientId=self.cid)
 
     @property
     def contact_model(self) -> ContactModel | None:
@@ -881,10 +935,14 @@ class SimWorld:
                 return w
             fx, fy, fz, tx, ty, tz = self._joint_readings()[3]
             # PyBullet reports the reaction that the parent exerts on the child (the tool), axes
-            # of the child's frame, moment about the child's centre of mass; the tool exerts the
-            # opposite on the sensor. Move the moment to the measurement point (link origin):
-            # tau += c x f with f = -reaction (scalar arithmetic: np.cross on 3-vectors costs
-            # tens of microseconds).
+            # of the child's inertial frame, moment about the child's centre of mass; the tool
+            # exerts the opposite on the sensor. Move the moment to the measurement point (link
+            # origin): tau += c x f with f = -reaction (scalar arithmetic: np.cross on 3-vectors
+            # costs tens of microseconds).
+            R = self._ft_R_link_inertial
+            if R is not None:  # a lopsided tool: inertial axes to the link's
+                fx, fy, fz = (R @ np.array((fx, fy, fz))).tolist()
+                tx, ty, tz = (R @ np.array((tx, ty, tz))).tolist()
             cx, cy, cz = self._ft_com_xyz
             fx, fy, fz = -fx, -fy, -fz
             w = np.array((fx, fy, fz, cy * fz - cz * fy - tx, cz * fx - cx * fz - ty, cx * fy - cy * fx - tz))
@@ -988,6 +1046,7 @@ class SimWorld:
         K = self.camera_intrinsics(width, height)
         with self.lock:
             self._check_open()
+            self._pose_tool_visuals()
             view, proj = self._gl_matrices(K)
             ld = (T_WORLD_BASE[:3, :3] @ np.asarray(self.config.light_direction)).tolist()
             flags = pb.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX if segmentation else pb.ER_NO_SEGMENTATION_MASK
@@ -1002,6 +1061,14 @@ class SimWorld:
         z[d >= 1.0] = 0.0
         segm = np.asarray(seg, dtype=np.int32).reshape(K.height, K.width) if segmentation else None
         return rgb, z.astype(np.float32), segm
+
+    def _pose_tool_visuals(self) -> None:
+        """Put the end flange's and the pegs' visual bodies where the sensor link is now."""
+        st = pb.getLinkState(self.arm_id, self.tool_link, computeForwardKinematics=True, physicsClientId=self.cid)
+        T_w_ft = _pose_matrix(st[4], st[5])
+        for bid, T_ft_frame in self._tool_visuals:
+            pos, quat = _pq(T_w_ft @ T_ft_frame)
+            pb.resetBasePositionAndOrientation(bid, pos, quat, physicsClientId=self.cid)
 
     def boxes_from_segmentation(self, seg: np.ndarray) -> list[LabelledBox]:
         """2-D boxes (pixels) of every visible flange, peg, hole and rack instance in ``seg`` (as

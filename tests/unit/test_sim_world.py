@@ -451,6 +451,80 @@ def test_static_ft_reads_the_payload_weight_in_the_sensor_frame_and_zero_removes
     assert np.linalg.norm(ft.read().force_n) > 1.0
 
 
+def test_the_tool_is_one_link_and_a_lopsided_tool_reads_its_weight_about_its_own_centre():
+    """The tool beyond the sensing element (sensor half, end flange, pegs) is one PyBullet link
+    with the parts' combined mass and inertia. Pegs off the flange's centre make the inertia
+    tensor non-diagonal, and PyBullet turns the link's inertial frame onto the principal axes;
+    the static reading is still the tool's weight in the sensor frame, with the moment about
+    the centre of mass worked out here from the parts."""
+    from dataclasses import replace
+
+    from pdlor.kinematics import ToolGeometry
+
+    pegs = ((0.030, 0.0), (-0.015, 0.020), (-0.010, -0.028))
+    cfg = replace(SimWorldConfig(), tool_geometry=ToolGeometry(peg_positions_m=pegs))
+    with SimWorld(cfg) as w:
+        import pybullet as pb
+
+        # 6 joints + the tool; end_flange and the pegs are frames of the tool link
+        assert pb.getNumJoints(w.arm_id, physicsClientId=w.cid) == 7
+        assert {"end_flange", "peg0", "peg1", "peg2"}.isdisjoint(w.link_index)
+        assert w._ft_R_link_inertial is not None  # noqa: SLF001 - the rotated case is the one tested
+        devs = w.devices()
+        ft, arm = devs.ft, devs.arm
+        ft.configure()
+        arm.configure()
+        ft._bias = np.zeros(6)  # noqa: SLF001 - unbiased
+        g = cfg.tool_geometry
+        m = _payload_mass(cfg)
+        flange_h = g.flange_offset_m - 2 * g.ft_offset_m
+        z_flange = g.flange_offset_m - g.ft_offset_m - flange_h / 2
+        z_peg = g.flange_offset_m - g.ft_offset_m + g.peg_length_m / 2
+        r_com = (cfg.ft_body_mass_kg * np.array([0.0, 0.0, g.ft_offset_m / 2])
+                 + cfg.flange_mass_kg * np.array([0.0, 0.0, z_flange])
+                 + sum(cfg.peg_mass_kg * np.array([x, y, z_peg]) for x, y in pegs)) / m
+        assert np.hypot(r_com[0], r_com[1]) > 2e-4  # off the axis
+        q = np.asarray(cfg.q_home_rad)
+        for dq in (np.zeros(6), np.array([0.0, 0.0, 0.0, 0.3, 0.9, 0.6])):
+            w.reset(q + dq)
+            w.step(300)
+            wr = ft.read()
+            R = w.kinematics.fk(arm.read().q_rad, "ft_sensor")[:3, :3]
+            f_expected = R.T @ np.array([0.0, 0.0, -m * GRAVITY_M_S2])
+            assert np.linalg.norm(wr.force_n - f_expected) < 1e-3
+            assert np.linalg.norm(wr.torque_nm - np.cross(r_com, f_expected)) < 2e-5
+            # the frames of the folded links are where the kinematics puts them
+            q_now = arm.read().q_rad
+            for name, frame in (("end_flange", "flange"), ("peg1", "peg1"), ("peg2", "peg2")):
+                T_pb, T_kin = w.link_pose_b(name), w.kinematics.fk(q_now, frame)
+                assert np.linalg.norm(T_pb[:3, 3] - T_kin[:3, 3]) < 1e-6, name
+                assert rotation_angle_rad(T_pb[:3, :3], T_kin[:3, :3]) < 1e-6, name
+
+
+def test_the_camera_sees_the_end_flange_and_each_peg_where_the_arm_holds_them(world):
+    """The end flange and the pegs are drawn by visual bodies that follow the tool link: each
+    one's box holds the projection of its frame (peg tips, the flange's peg face), and the
+    boxes move with the arm."""
+    cam = world.devices().camera
+    if cam.lifecycle is Lifecycle.UNCONFIGURED:
+        cam.configure()
+    home = np.asarray(world.config.q_home_rad)
+    centres = []
+    for dq in (np.zeros(6), np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.5])):
+        world.reset(home + dq)
+        _, boxes = cam.read_labelled()
+        poses = world.object_poses_b()
+        tool = {b.name: b for b in boxes if b.name == "end_flange" or b.label == "peg"}
+        assert "end_flange" in tool and tool["end_flange"].label == "flange"
+        assert sum(1 for b in tool.values() if b.label == "peg") >= 2
+        for name, bx in tool.items():
+            u, v, _ = world.project_points(poses[name][:3, 3])[0]
+            assert bx.x0 - 1 <= u <= bx.x1 + 1 and bx.y0 - 1 <= v <= bx.y1 + 1, (name, bx, u, v)
+        b = tool["end_flange"]
+        centres.append(np.array([(b.x0 + b.x1) / 2, (b.y0 + b.y1) / 2]))
+    assert np.linalg.norm(centres[1] - centres[0]) > 10.0  # pixels: the drawing followed the arm
+
+
 def test_one_state_request_per_step_gives_what_pybullet_reports_for_joints_and_sensor(w):
     """The world asks PyBullet for the arm joints and the sensor joint in one request per
     physics step: while the arm moves, q, dq and the F/T reading are bit for bit PyBullet's
