@@ -628,8 +628,20 @@ class ControlPipeline:
 
     # ------------------------------------------------------------------ the tick
     def _out(self, q, dq, verdict, T, ik_ok, status, w) -> PipelineOutput:
-        return PipelineOutput(q, dq, self._mode, verdict, T, ik_ok, status,
-                              self.controller.stiffness, w)
+        # PipelineOutput(q, dq, mode, verdict, T, ik_ok, status, stiffness, w), without the
+        # frozen dataclass's per-field object.__setattr__ (about 1 us a tick)
+        out = object.__new__(PipelineOutput)
+        d = out.__dict__
+        d["q_cmd_rad"] = q
+        d["dq_cmd_rad_s"] = dq
+        d["mode"] = self._mode
+        d["verdict"] = verdict
+        d["T_cmd_b"] = T
+        d["ik_ok"] = ik_ok
+        d["status"] = status
+        d["stiffness"] = self.controller.stiffness
+        d["wrench_ctrl"] = w
+        return out
 
     def _restart_from_hold(self, arm_state: object, q_meas: np.ndarray) -> None:
         """Released from a protective stop (into NORMAL or RECOVERY, or into the watchdog's

@@ -205,10 +205,11 @@ class Pose:
         array and ``quat_xyzw`` a unit float64 (4,) array with w >= 0. The arrays are taken
         as they are (not copied). Anything from outside goes through the normal constructor."""
         p = object.__new__(cls)
-        object.__setattr__(p, "position_m", position_m)
-        object.__setattr__(p, "quat_xyzw", quat_xyzw)
-        object.__setattr__(p, "frame", frame)
-        object.__setattr__(p, "child", child)
+        d = p.__dict__  # the frozen dataclass's fields, without its per-field object.__setattr__
+        d["position_m"] = position_m
+        d["quat_xyzw"] = quat_xyzw
+        d["frame"] = frame
+        d["child"] = child
         return p
 
     @classmethod

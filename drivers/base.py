@@ -108,6 +108,23 @@ class ArmState:
     """Joint positions the controller's drives are holding/tracking now (UR ``target_q``), when
     the arm reports them; under load they differ from ``q_rad`` by the servo error."""
 
+    @classmethod
+    def trusted(cls, stamp_s: float, q_rad: np.ndarray, dq_rad_s: np.ndarray, tcp_pose_b: Pose,
+                robot_mode: RobotMode, safety_mode: SafetyMode, target_q_rad: np.ndarray | None) -> ArmState:
+        """The same ArmState as the constructor's, built without the frozen dataclass's
+        per-field ``object.__setattr__`` (about 1 us less, once per tick on the 500 Hz path):
+        for a driver's own readings, every field given."""
+        s = object.__new__(cls)
+        d = s.__dict__
+        d["stamp_s"] = stamp_s
+        d["q_rad"] = q_rad
+        d["dq_rad_s"] = dq_rad_s
+        d["tcp_pose_b"] = tcp_pose_b
+        d["robot_mode"] = robot_mode
+        d["safety_mode"] = safety_mode
+        d["target_q_rad"] = target_q_rad
+        return s
+
 
 @dataclass(frozen=True)
 class Wrench:

@@ -438,7 +438,7 @@ class SimArm(Arm):
             c = self._read_cache
             if c is not None and c[0] == key:
                 _, stamp, q, dq, pose, sm, tq = c
-                return ArmState(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
+                return ArmState.trusted(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
             w._check_open()
             _, q, dq, _ = w._joint_readings()  # the world's own arrays, finite (PyBullet state)
             # The pose comes from our own kinematics: no re-validation (Pose.from_matrix_trusted).
@@ -448,7 +448,7 @@ class SimArm(Arm):
             # The cache keeps the world's arrays (never written: each step replaces them), the
             # caller gets copies.
             self._read_cache = (key, stamp, q, dq, pose, sm, tq)
-            return ArmState(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
+            return ArmState.trusted(stamp, q.copy(), dq.copy(), pose, rm, sm, tq.copy())
 
     # -------------------------------------------------------------- commands
 

@@ -170,6 +170,37 @@ def test_pose_rejects_nan():
         Pose(np.zeros(3), np.zeros(4))
 
 
+def test_trusted_constructors_build_what_the_dataclass_constructors_build():
+    """ArmState.trusted, Pose.trusted and the pipeline's output skip the frozen dataclasses'
+    per-field setattr on the 500 Hz path: the objects are equal to the constructors', carry
+    exactly the dataclass fields, and stay frozen."""
+    from pdlor.control.pipeline import ControlPipeline, PipelineConfig, PipelineOutput
+    from pdlor.drivers.base import ArmState, RobotMode, SafetyMode
+    from pdlor.kinematics import UR10Kinematics
+
+    pose = Pose.trusted(np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.6, 0.8]), "base", "tool0")
+    assert repr(pose) == repr(Pose(np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.6, 0.8]), "base", "tool0"))
+    q = np.linspace(-0.5, 0.5, 6)
+    args = (1.25, q, q * 0.1, pose, RobotMode.RUNNING, SafetyMode.PROTECTIVE_STOP, q + 0.01)
+    for cls, obj, ref in ((Pose, pose, None), (ArmState, ArmState.trusted(*args), ArmState(*args))):
+        assert set(vars(obj)) == {f.name for f in dataclasses.fields(cls)}
+        if ref is not None:
+            assert repr(obj) == repr(ref)  # numpy fields: the dataclass's == is ambiguous
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            obj.frame = "x"  # type: ignore[misc]
+    kin = UR10Kinematics()
+    pipe = ControlPipeline(PipelineConfig(), kin)
+    q0 = np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0])
+    st = ArmState(0.0, q0, np.zeros(6), Pose.from_matrix(kin.fk(q0)), target_q_rad=q0)
+    out = pipe.tick(st, np.zeros(6), 0.0)
+    assert type(out) is PipelineOutput
+    assert set(vars(out)) == {f.name for f in dataclasses.fields(PipelineOutput)}
+    again = dataclasses.replace(out)  # through the constructor
+    assert repr(again) == repr(out)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.status = "x"  # type: ignore[misc]
+
+
 # ----------------------------------------------------------------------------- config
 
 
