@@ -266,15 +266,27 @@ def world_payload_ft(cfg: SimWorldConfig) -> tuple[float, tuple[float, float, fl
     F/T sensor carries (the sensor's outer half, the end flange, the pegs), from the same
     numbers the tool's URDF is generated from: the payload a pipeline compensates on this
     world (``[pipeline.wrench]``; the daemon fills it in for ``--hardware sim``)."""
-    g = cfg.tool_geometry
-    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
-    d = g.flange_offset_m - g.ft_offset_m  # sensor -> flange face
-    parts = [(cfg.ft_body_mass_kg, (0.0, 0.0, g.ft_offset_m / 2.0)),
-             (cfg.flange_mass_kg, (0.0, 0.0, d - flange_h / 2.0))]
-    parts += [(cfg.peg_mass_kg, (x, y, d + g.peg_length_m / 2.0)) for x, y in g.peg_positions_m]
+    parts = _tool_parts(cfg)
     m = sum(p[0] for p in parts)
     com = tuple(float(sum(p[0] * p[1][i] for p in parts) / m) for i in range(3))
     return float(m), com  # type: ignore[return-value]
+
+
+_SENSOR_RADIUS_M = 0.0225
+
+
+def _tool_parts(cfg: SimWorldConfig) -> list[tuple[float, tuple[float, float, float], float, float]]:
+    """The rigid tool on the sensor joint, part by part: ``(mass kg, centre of mass in
+    ft_sensor m, radius m, height m)`` of the sensor's outer half, the end flange and each peg,
+    each a solid cylinder about z."""
+    g = cfg.tool_geometry
+    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
+    d = g.flange_offset_m - g.ft_offset_m  # sensor -> flange face
+    L = g.peg_length_m
+    parts = [(cfg.ft_body_mass_kg, (0.0, 0.0, g.ft_offset_m / 2.0), _SENSOR_RADIUS_M, g.ft_offset_m),
+             (cfg.flange_mass_kg, (0.0, 0.0, d - flange_h / 2.0), cfg.flange_radius_m, flange_h)]
+    parts += [(cfg.peg_mass_kg, (x, y, d + L / 2.0), cfg.peg_diameter_m / 2.0, L) for x, y in g.peg_positions_m]
+    return parts
 
 
 def rpy_matrix(xyz: Vec3, rpy: Vec3) -> np.ndarray:
@@ -305,9 +317,6 @@ def _tool_meshes(cfg: SimWorldConfig) -> tuple[Path, Path, Path]:
             write_obj(cylinder(cfg.peg_diameter_m / 2.0, -g.peg_length_m, 0.0, 32), "peg"))
 
 
-_SENSOR_RADIUS_M = 0.0225
-
-
 def _tool_frames(cfg: SimWorldConfig) -> dict[str, np.ndarray]:
     """``T_ft_sensor_frame`` of the end flange (peg face) and of each peg (tip)."""
     g = cfg.tool_geometry
@@ -321,14 +330,8 @@ def _tool_frames(cfg: SimWorldConfig) -> dict[str, np.ndarray]:
 def _tool_inertia(cfg: SimWorldConfig) -> tuple[float, np.ndarray, np.ndarray]:
     """Mass (kg), centre of mass (m) and inertia tensor about it (kg*m^2) of the rigid tool that
     hangs on the sensor joint: the sensor's outer half, the end flange and the pegs, axes and
-    origin of the ``ft_sensor`` frame. Each part is a solid cylinder about z."""
-    g = cfg.tool_geometry
-    flange_h = g.flange_offset_m - 2.0 * g.ft_offset_m
-    d_f = g.flange_offset_m - g.ft_offset_m
-    rp, L = cfg.peg_diameter_m / 2.0, g.peg_length_m
-    parts = [(cfg.ft_body_mass_kg, (0.0, 0.0, g.ft_offset_m / 2.0), _SENSOR_RADIUS_M, g.ft_offset_m),
-             (cfg.flange_mass_kg, (0.0, 0.0, d_f - flange_h / 2.0), cfg.flange_radius_m, flange_h)]
-    parts += [(cfg.peg_mass_kg, (x, y, d_f + L / 2.0), rp, L) for x, y in g.peg_positions_m]
+    origin of the ``ft_sensor`` frame (:func:`_tool_parts`)."""
+    parts = _tool_parts(cfg)
     mass = sum(p[0] for p in parts)
     com = sum(m * np.asarray(c) for m, c, _, _ in parts) / mass
     inertia = np.zeros((3, 3))
