@@ -11,7 +11,12 @@ transport both ways and the client's and Zenoh's Python around it (from the daem
 ``lockstep``), and how many requests the daemon took while it busy-waited for them
 (``lockstep_spin_s``).
 
-    .venv/bin/python bench/bench_lockstep.py [--seconds 4] [--lockstep-spin-s 0] [--cpu-wake-latency-us -1]
+    .venv/bin/python bench/bench_lockstep.py [--seconds 20] [--lockstep-spin-s 0] [--cpu-wake-latency-us -1]
+
+``--seconds`` is the simulated time of the 500-tick phase and of the in-process run (20 s: a
+second of wall time at 20x; 1 and 10 ticks per step run 1 s, 50 ticks 4 s). The 500-tick line
+also gives the median and the slowest of its requests (one simulated second each): a host
+stall of a few tens of milliseconds shows there and not in the others.
 """
 
 from __future__ import annotations
@@ -44,7 +49,8 @@ def split_text(before: dict, after: dict, wall_s: float) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--seconds", type=float, default=4.0, help="simulated seconds per measurement")
+    p.add_argument("--seconds", type=float, default=20.0,
+                   help="simulated seconds of the 500-tick phase and the in-process run")
     p.add_argument("--hardware", default="sim", choices=["sim", "fake"])
     p.add_argument("--lockstep-spin-s", type=float, default=None,
                    help="daemon lockstep_spin_s (default: the daemon's, 0.002; 0: it never busy-waits)")
@@ -61,19 +67,33 @@ def main() -> None:
             RobotClient.connect(d.robot_id, [d.endpoint]) as c:
         r = c.step(1)
         q0 = r.arm.q_rad.copy()
-        for n in (1, 10, 50, 500):
-            ticks = int(a.seconds / dt) if n > 1 else int(min(a.seconds, 1.0) / dt)
+        for n, sim_s in ((1, min(a.seconds, 1.0)), (10, min(a.seconds, 1.0)), (50, min(a.seconds, 4.0)),
+                         (500, a.seconds)):
+            ticks = max(n, int(round(sim_s / dt / n)) * n)
             c.step(1, m.MoveJoint(q0 + np.array([0.3, 0, 0, 0, 0, 0])))
             before = c.info()["lockstep"]
+            walls = []
             t = time.perf_counter()
             done = 0
+            every = int(round(4.0 / dt))  # a new joint move every 4 simulated seconds, as in a 4 s phase
             while done < ticks:
-                c.step(n)
+                cmd = None
+                if done and done % every < n:
+                    toward = q0 + np.array([0.3, 0, 0, 0, 0, 0]) * ((done // every + 1) % 2)
+                    cmd = m.MoveJoint(toward)
+                t_req = time.perf_counter()
+                c.step(n, cmd)
+                walls.append(time.perf_counter() - t_req)
                 done += n
             wall = time.perf_counter() - t
             after = c.info()["lockstep"]
+            per_req = ""
+            if n == 500:
+                rates = n * dt / np.asarray(walls)
+                per_req = (f"; its {len(walls)} requests: median {np.median(rates):.2f}, slowest "
+                           f"{rates.min():.2f} sim-s per wall-s")
             print(f"  daemon, {n:3d} ticks/step: {done * dt / wall:6.2f} sim-s per wall-s "
-                  f"({wall / done * 1e6:.0f} us per tick)")
+                  f"({wall / done * 1e6:.0f} us per tick){per_req}")
             print("    " + split_text(before, after, wall))
             c.step(1, m.MoveJoint(q0))
             c.step(500)
@@ -89,10 +109,14 @@ def main() -> None:
     hw = build_hardware(a.hardware, 500.0, True)
     loop = ControlLoop(hw, Null(), LoopConfig(lockstep=True))
     loop.start()
-    loop.submit("cmd/move_joint", m.MoveJoint(loop._last_state.q_rad + np.array([0.3, 0, 0, 0, 0, 0])))
+    q_home = loop._last_state.q_rad.copy()
+    loop.submit("cmd/move_joint", m.MoveJoint(q_home + np.array([0.3, 0, 0, 0, 0, 0])))
     ticks = int(a.seconds / dt)
+    every = int(round(4.0 / dt))
     t = time.perf_counter()
-    for _ in range(ticks):
+    for i in range(ticks):
+        if i and i % every == 0:  # as through the daemon: a new joint move every 4 simulated seconds
+            loop.submit("cmd/move_joint", m.MoveJoint(q_home + np.array([0.3, 0, 0, 0, 0, 0]) * ((i // every + 1) % 2)))
         loop.tick(feed_watchdog=True, publish=False)
     wall = time.perf_counter() - t
     print(f"  in process (no Zenoh):    {ticks * dt / wall:6.2f} sim-s per wall-s ({wall / ticks * 1e6:.0f} us per tick)")
