@@ -616,13 +616,6 @@ class SimWorld:
         self._ft_com_xyz = tuple(float(v) for v in self._ft_com_offset)
         R_inertial = quat_to_matrix(np.asarray(di[4], dtype=np.float64))
         self._ft_R_link_inertial = None if np.allclose(R_inertial, np.eye(3), rtol=0.0, atol=1e-15) else R_inertial
-        parent = {j: pb.getJointInfo(self.arm_id, j, physicsClientId=cid)[16]
-                  for j in range(pb.getNumJoints(self.arm_id, physicsClientId=cid))}
-        sub = {self.ft_joint}
-        for j in sorted(parent):  # URDF link indices: a parent comes before its children
-            if parent[j] in sub:
-                sub.add(j)
-        self._ft_subtree = sorted(sub - {self.ft_joint})
         # What the camera sees of the tool beyond the sensor: visual bodies (no collision, no
         # mass) that follow the sensor link, posed before each render (_pose_tool_visuals).
         _, flange_mesh, peg_mesh = _tool_meshes(cfg)
@@ -954,23 +947,13 @@ class SimWorld:
             return w
 
     def _payload_weight_ft(self) -> np.ndarray:
-        """The static reading now: the weight of the sensor's outer link and everything it
-        carries (end flange, pegs), ``ft_sensor`` frame, moment about its origin (N, N*m)."""
-        cid = self.cid
-        links = [self.ft_joint, *self._ft_subtree]
-        st = pb.getLinkState(self.arm_id, self.ft_joint, computeForwardKinematics=True, physicsClientId=cid)
-        T_w_ft = _pose_matrix(st[4], st[5])
-        R_t = T_w_ft[:3, :3].T
-        g_ft = R_t @ np.array((0.0, 0.0, -self.config.gravity_m_s2))
-        f = np.zeros(3)
-        tau = np.zeros(3)
-        for li in links:
-            mass = pb.getDynamicsInfo(self.arm_id, li, physicsClientId=cid)[0]
-            com_w = pb.getLinkState(self.arm_id, li, computeForwardKinematics=True, physicsClientId=cid)[0]
-            r = R_t @ (np.asarray(com_w) - T_w_ft[:3, 3])
-            f += mass * g_ft
-            tau += np.cross(r, mass * g_ft)
-        return np.concatenate([f, tau])
+        """The static reading now: the weight of the sensor's outer link, which carries the end
+        flange and the pegs, ``ft_sensor`` frame, moment about its origin (N, N*m)."""
+        st = pb.getLinkState(self.arm_id, self.tool_link, computeForwardKinematics=True, physicsClientId=self.cid)
+        R_t = _pose_matrix(st[4], st[5])[:3, :3].T
+        mass = pb.getDynamicsInfo(self.arm_id, self.tool_link, physicsClientId=self.cid)[0]
+        f = mass * (R_t @ np.array((0.0, 0.0, -self.config.gravity_m_s2)))
+        return np.concatenate([f, np.cross(self._ft_com_offset, f)])
 
     # ------------------------------------------------------------------ objects
 
