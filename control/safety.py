@@ -455,21 +455,27 @@ class SafetySupervisor:
         if safety_mode is not None and int(safety_mode) in _STOP_SAFETY_MODES:
             return f"robot safety mode {int(safety_mode)} (stop/fault)"
         self._kind = "state"
-        if q.shape != (6,) or not all_finite(q):
+        # Each array goes to a list once; a NaN or an inf makes its sum non-finite (all_finite).
+        ql = q.tolist() if q.shape == (6,) else None
+        if ql is None or not math.isfinite(sum(ql)):
             return "joint position not finite or not 6 values"
-        if dq is not None and (dq.shape != (6,) or not all_finite(dq)):
-            return "joint speed not finite or not 6 values"
+        dql = None
+        if dq is not None:
+            dql = dq.tolist() if dq.shape == (6,) else None
+            if dql is None or not math.isfinite(sum(dql)):
+                return "joint speed not finite or not 6 values"
         if wrench is not None:
-            if wrench.shape != (6,) or not all_finite(wrench):
+            wl = wrench.tolist() if wrench.shape == (6,) else None
+            if wl is None or not math.isfinite(sum(wl)):
                 return "wrench not finite or not 6 values"
-            why = self._wrench_violation(wrench) if skip != "wrench" else None
+            why = self._wrench_violation(wl) if skip != "wrench" else None
             if why is not None:
                 return why
         self._kind = "joint"
-        why = self._joint_violation(q.tolist()) if skip != "joint" else None
-        if why is None and dq is not None:
+        why = self._joint_violation(ql) if skip != "joint" else None
+        if why is None and dql is not None:
             self._kind = "speed"
-            why = self._speed_violation(dq.tolist())
+            why = self._speed_violation(dql)
         if why is None and skip != "workspace":
             self._kind = "workspace"
             why = self._workspace_violation(q)
@@ -477,11 +483,11 @@ class SafetySupervisor:
             self._kind = None
         return why
 
-    def _force_torque_norms(self, wrench: np.ndarray) -> tuple[float, float]:
-        w0, w1, w2, w3, w4, w5 = wrench.tolist()
+    def _force_torque_norms(self, wrench: np.ndarray | list[float]) -> tuple[float, float]:
+        w0, w1, w2, w3, w4, w5 = wrench.tolist() if isinstance(wrench, np.ndarray) else wrench
         return math.sqrt(w0 * w0 + w1 * w1 + w2 * w2), math.sqrt(w3 * w3 + w4 * w4 + w5 * w5)
 
-    def _wrench_violation(self, wrench: np.ndarray) -> str | None:
+    def _wrench_violation(self, wrench: np.ndarray | list[float]) -> str | None:
         fn, tn = self._force_torque_norms(wrench)
         if fn > self.cfg.force_limit_n:
             self._kind = "force"

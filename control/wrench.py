@@ -21,6 +21,7 @@ or ``"ctrl"`` (the controlled frame's own axes).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -32,7 +33,7 @@ except ImportError:  # only the wheel's build needs Cython (pdlor._native)
     from pdlor._native import cython_shim as cython
 
 from pdlor.config import check_finite_fields
-from pdlor.control._fast import all_finite, as_f64, cross3
+from pdlor.control._fast import as_f64, cross3
 from pdlor.errors import ConfigError
 from pdlor.geometry import rotvec_to_matrix
 
@@ -135,18 +136,22 @@ class WrenchProcessor:
         returns the last output unchanged (the caller's safety check sees the NaN)."""
         w = as_f64(wrench_ft)
         R = np.asarray(R_base_ft, dtype=np.float64)
-        if w.shape != (6,) or R.shape != (3, 3) or not all_finite(w) or not all_finite(R):
+        if w.shape != (6,) or R.shape != (3, 3):
             return self._out.copy()
         # Scalar arithmetic (numpy calls on 3-vectors cost ~1-5 us each; this runs at 500 Hz).
         # Same formulas as gravity_ft(): f_g = m R^T g_b, tau_g = c x f_g.
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+        w0, w1, w2, w3, w4, w5 = w.tolist()
+        # all_finite on the values already taken out (a NaN or an inf makes a sum non-finite)
+        if not (math.isfinite(w0 + w1 + w2 + w3 + w4 + w5)
+                and math.isfinite(r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21 + r22)):
+            return self._out.copy()
         gx, gy, gz = self._g_b_l
         mass = self._m
         fgx = mass * (r00 * gx + r10 * gy + r20 * gz)
         fgy = mass * (r01 * gx + r11 * gy + r21 * gz)
         fgz = mass * (r02 * gx + r12 * gy + r22 * gz)
         cx, cy, cz = self._com_l
-        w0, w1, w2, w3, w4, w5 = w.tolist()
         b0, b1, b2, b3, b4, b5 = self.bias_ft.tolist()
         fx, fy, fz = w0 - b0 - fgx, w1 - b1 - fgy, w2 - b2 - fgz
         tx = w3 - b3 - (cy * fgz - cz * fgy)

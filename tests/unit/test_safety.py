@@ -31,6 +31,21 @@ def test_nominal_state_is_ok(sup: SafetySupervisor) -> None:
     assert v.ok and not v.protective_stop and not v.decelerate and v.reason is None
 
 
+@pytest.mark.parametrize("q,dq,wrench,why", [
+    (Q0 + np.array([np.nan, 0, 0, 0, 0, 0]), None, ZERO_W, "joint position not finite"),
+    (Q0[:5], None, ZERO_W, "joint position not finite or not 6 values"),
+    (Q0, np.array([0, 0, np.inf, 0, 0, 0]), ZERO_W, "joint speed not finite"),
+    (Q0, np.zeros(5), ZERO_W, "joint speed not finite or not 6 values"),
+    (Q0, None, np.array([0, 0, 0, 0, -np.inf, 0]), "wrench not finite"),
+    (Q0, None, np.zeros(7), "wrench not finite or not 6 values"),
+])
+def test_a_non_finite_or_misshapen_state_stops_with_its_reason(ur10, q, dq, wrench, why) -> None:
+    sup = SafetySupervisor(SafetyConfig(recovery_enabled=False), ur10)
+    st = ArmState(0.0, np.asarray(q, float), np.zeros(6) if dq is None else np.asarray(dq, float), Pose.identity())
+    v = sup.check(st, wrench, 0.0)
+    assert not v.ok and v.protective_stop and why in v.reason
+
+
 @pytest.mark.parametrize("wrench,word", [
     (np.array([80.0, 70.0, 0, 0, 0, 0]), "force"),  # norm 106 N > 100 N
     (np.array([0, 0, -100.5, 0, 0, 0]), "force"),

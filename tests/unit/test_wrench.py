@@ -87,6 +87,11 @@ def test_non_finite_reading_holds_last_output_and_bad_config_rejected() -> None:
     wp = WrenchProcessor()
     good = wp.process(np.array([1.0, 2, 3, 0, 0, 0]), np.eye(3), 0.002)
     assert np.array_equal(wp.process(np.array([np.nan, 0, 0, 0, 0, 0]), np.eye(3), 0.002), good)
+    assert np.array_equal(wp.process(np.array([0, 0, 0, 0, 0, np.inf]), np.eye(3), 0.002), good)
+    R_bad = np.eye(3)
+    R_bad[1, 2] = np.nan
+    assert np.array_equal(wp.process(np.array([1.0, 2, 3, 0, 0, 0]), R_bad, 0.002), good)
+    assert np.array_equal(wp.process(np.array([4.0, 0, 0, 0, 0, 0]), np.eye(3), 0.002), [4.0, 0, 0, 0, 0, 0])
     with pytest.raises(ConfigError):
         WrenchProcessorConfig(payload_mass_kg=-1.0)
     with pytest.raises(ConfigError):
