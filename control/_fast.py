@@ -28,6 +28,15 @@ def all_finite(a: np.ndarray) -> bool:
     return math.isfinite(sum(a.tolist() if a.ndim == 1 else a.ravel().tolist()))
 
 
+def finite_list6(a: np.ndarray) -> list[float] | None:
+    """``a.tolist()`` when ``a`` is a (6,) array of finite values, else None: the check and the
+    values for the arithmetic after it from one conversion (same test as :func:`all_finite`)."""
+    if a.shape != (6,):
+        return None
+    values = a.tolist()
+    return values if math.isfinite(sum(values)) else None
+
+
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b for 3-vectors."""
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])

@@ -57,7 +57,7 @@ try:
 except ImportError:  # only the wheel's build needs Cython (pdlor._native)
     from pdlor._native import cython_shim as cython
 
-from pdlor.control._fast import all_finite, as_f64, matrix_to_rotvec
+from pdlor.control._fast import all_finite, as_f64, finite_list6, matrix_to_rotvec
 from pdlor.drivers.base import check_vector
 from pdlor.errors import ConfigError, LimitViolation
 
@@ -455,18 +455,18 @@ class SafetySupervisor:
         if safety_mode is not None and int(safety_mode) in _STOP_SAFETY_MODES:
             return f"robot safety mode {int(safety_mode)} (stop/fault)"
         self._kind = "state"
-        # Each array goes to a list once; a NaN or an inf makes its sum non-finite (all_finite).
-        ql = q.tolist() if q.shape == (6,) else None
-        if ql is None or not math.isfinite(sum(ql)):
+        # Each array goes to a list once, for the check and for the rules after it.
+        ql = finite_list6(q)
+        if ql is None:
             return "joint position not finite or not 6 values"
         dql = None
         if dq is not None:
-            dql = dq.tolist() if dq.shape == (6,) else None
-            if dql is None or not math.isfinite(sum(dql)):
+            dql = finite_list6(dq)
+            if dql is None:
                 return "joint speed not finite or not 6 values"
         if wrench is not None:
-            wl = wrench.tolist() if wrench.shape == (6,) else None
-            if wl is None or not math.isfinite(sum(wl)):
+            wl = finite_list6(wrench)
+            if wl is None:
                 return "wrench not finite or not 6 values"
             why = self._wrench_violation(wl) if skip != "wrench" else None
             if why is not None:

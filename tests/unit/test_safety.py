@@ -359,3 +359,16 @@ def test_all_finite_on_vectors_and_matrices():
         assert not all_finite(m)
     assert not all_finite(np.array([np.inf, -np.inf]))  # the sum is NaN, not 0
     assert not all_finite(np.array([1.5e308, 1.5e308]))  # overflows: counted as not finite
+
+
+def test_finite_list6_gives_the_values_only_for_six_finite_ones():
+    from pdlor.control._fast import finite_list6
+
+    q = np.linspace(-1.0, 1.0, 6)
+    assert finite_list6(q) == q.tolist()
+    for bad in (np.nan, np.inf, -np.inf):
+        for i in range(6):
+            v = q.copy()
+            v[i] = bad
+            assert finite_list6(v) is None, v
+    assert finite_list6(np.zeros(5)) is None and finite_list6(np.zeros((2, 3))) is None
